@@ -1,0 +1,538 @@
+"""DynaWM: concurrent teacher-student PPO with a world-model regularizer and a momentum target encoder.
+
+Reads top to bottom as the paper's Algorithm 1 (dynawm.tex §III): `DynaWM.collect` fills one rollout buffer for
+both groups (robot i is a student if i % 4 == 0, the paper's 3000/1000 split), `DynaWM.update` runs
+GAE (line 6), the epoch loop of world-model (eq. 5), PPO (eq. 2) and value (eq. 3) steps (lines 7-13), and
+the student epochs with L_moment (eq. 9) + λ·L_mse (eq. 10) and the EMA of eq. 8 (lines 14-18).
+Naming: b_ = whole rollout buffer, mb_ = one minibatch; θᵗ teacher encoder, θˢ student encoder,
+θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
+Paper contradictions and the choices made are listed in notes/choices_train.md.
+"""
+import copy
+import math
+import os
+import pickle
+from collections import defaultdict
+
+import numpy as np
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from networks import Actor, Critic, Encoder, RunningNorm, WorldModel, mlp, WORLD_MODELS
+
+METHODS = ("dynawm", "cts", "rma", "robust")
+FORMAT_VERSION = 1
+NETWORKS = ("obs_norm", "priv_norm", "teacher_encoder", "student_encoder", "target_encoder", "predictor",
+            "world_model", "actor", "critic")
+
+
+class NonFiniteLoss(RuntimeError):
+    """A loss became NaN or inf; the message names the loss."""
+
+
+def resolve_variant(alg: dict) -> tuple:
+    """(method, world_model, momentum_target) from the algorithm config, checked for consistency (§IV-B).
+
+    cts = world_model off + momentum_target off; rma (teacher only) and robust (no privileged input) have
+    neither a world model nor a student to distil.
+    """
+    method, wm, mt = alg["method"], alg["world_model"], alg["momentum_target"]
+    if method not in METHODS:
+        raise ValueError(f"algorithm.method: unknown method {method!r}, expected one of {METHODS}")
+    if wm not in WORLD_MODELS:
+        raise ValueError(f"algorithm.world_model: unknown world model {wm!r}, expected one of {WORLD_MODELS}")
+    if not isinstance(mt, bool):
+        raise ValueError(f"algorithm.momentum_target: expected true/false, got {mt!r}")
+    if method != "dynawm" and (wm != "off" or mt):
+        raise ValueError(f"algorithm.method={method} requires algorithm.world_model=off and "
+                         f"algorithm.momentum_target=false (got {wm}, {mt}); use train.py --method {method}")
+    return method, wm, mt
+
+
+def variant_name(cfg: dict) -> str:
+    """Short run name: 'dynawm-res-mt', 'dynawm-off-nomt', 'cts', 'rma', 'robust'."""
+    method, wm, mt = resolve_variant(cfg["algorithm"])
+    return f"dynawm-{wm}-{'mt' if mt else 'nomt'}" if method == "dynawm" else method
+
+
+class Agent(nn.Module):
+    """Every network of one variant plus the observation normalizers (API used by evaluate.py).
+
+    Public methods take raw env observations and normalize inside. Networks a variant lacks are None:
+    rma has no student encoder, robust no teacher encoder (its history encoder is trained by PPO).
+    """
+
+    def __init__(self, cfg: dict, num_obs: int, num_privileged: int, history_len: int, num_actions: int):
+        super().__init__()
+        pol, alg = cfg["policy"], cfg["algorithm"]
+        self.method, self.wm_kind, self.momentum = resolve_variant(alg)
+        self.num_obs, self.num_privileged, self.history_len = num_obs, num_privileged, history_len
+        act, lat, unit = pol["activation"], pol["latent_dim"], pol["normalize_latent"]
+        self.latent_dim = lat
+        self.obs_norm = RunningNorm(num_obs, pol["obs_clip"])
+        self.priv_norm = RunningNorm(num_privileged, pol["obs_clip"]) if self.method != "robust" else None
+        self.teacher_encoder = (Encoder(num_privileged, pol["teacher_encoder"], lat, act, unit)
+                                if self.method != "robust" else None)                            # E_θᵗ
+        self.student_encoder = (Encoder(num_obs * history_len, pol["student_encoder"], lat, act, unit)
+                                if self.method != "rma" else None)                               # E_θˢ
+        self.target_encoder = self.predictor = None
+        if self.momentum:
+            self.target_encoder = copy.deepcopy(self.student_encoder).requires_grad_(False)      # E_θ̂ˢ
+            self.predictor = mlp(lat, pol["predictor"], lat, act)                                # q_ξ
+        self.world_model = None
+        self.wm_sees_action = alg["world_model_sees_action"]
+        if self.wm_kind != "off":                                                                # W_ω
+            wm_in = lat + num_privileged + (num_actions if self.wm_sees_action else 0)
+            self.world_model = WorldModel(self.wm_kind, wm_in, num_privileged,
+                                          pol["world_model"]["width"], pol["world_model"]["num_blocks"])
+        self.actor = Actor(lat, num_obs, pol["actor"], num_actions, act, pol["init_std"])         # θ, std
+        critic_in = num_obs * history_len if self.method == "robust" else num_privileged
+        self.critic = Critic(critic_in, pol["critic"], act)                                       # φ
+
+    @property
+    def has_student_group(self) -> bool:
+        """CTS student robots exist (dynawm, cts); rma and robust train a single PPO group."""
+        return self.method in ("dynawm", "cts")
+
+    def networks(self) -> dict:
+        """{name: module} of every network this variant has (checkpoint keys)."""
+        return {n: getattr(self, n) for n in NETWORKS if getattr(self, n) is not None}
+
+    # --- inputs already normalized (training code) ---
+    def policy_latent(self, s_n: torch.Tensor, h_n: torch.Tensor) -> torch.Tensor:
+        """The latent that PPO trains: E_θᵗ(s) (robust: the proprioceptive history encoder)."""
+        return self.student_encoder(h_n) if self.method == "robust" else self.teacher_encoder(s_n)
+
+    def value(self, s_n: torch.Tensor, h_n: torch.Tensor) -> torch.Tensor:
+        """V_φ on privileged s_t (robust: on the proprioceptive history)."""
+        return self.critic(h_n if self.method == "robust" else s_n)
+
+    # --- raw env inputs (contract API) ---
+    def teacher_latent(self, privileged: torch.Tensor) -> torch.Tensor:
+        """zᵗ = E_θᵗ(s_t)."""
+        if self.teacher_encoder is None:
+            raise ValueError(f"method {self.method!r} has no teacher encoder")
+        return self.teacher_encoder(self.priv_norm(privileged))
+
+    def student_latent(self, obs_history: torch.Tensor) -> torch.Tensor:
+        """zˢ = E_θˢ(o_{t:t-H}) from the online student encoder; obs_history is (N, H, num_obs), oldest first."""
+        if self.student_encoder is None:
+            raise ValueError(f"method {self.method!r} has no student encoder")
+        return self.student_encoder(self.obs_norm(obs_history))
+
+    def act_teacher(self, privileged: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic teacher action actor(E_θᵗ(s), o)."""
+        return self.actor(self.teacher_latent(privileged), self.obs_norm(obs))
+
+    def act_student(self, obs_history: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic deployed action actor(E_θˢ(o_hist), o) (§IV-D: student encoder + actor)."""
+        return self.actor(self.student_latent(obs_history), self.obs_norm(obs))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Loss pieces (module functions so that tests can check each against the paper's formula)
+# ---------------------------------------------------------------------------------------------------------
+def gaussian_log_prob(a: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log π(a) of a diagonal Gaussian, summed over action dims."""
+    return (-0.5 * ((a - mean) / log_std.exp()).square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def compute_gae(rewards, values, dones, timeout_values, last_values, gamma: float, lam: float):
+    """GAE (Alg. 1 line 6) over (T, N) tensors; returns (Â, R̂ = Â + V).
+
+    A time-out is not a real end: its reward gets γ·V(final state) added (timeout_values holds V(s_final)
+    at time-out steps, 0 elsewhere), and the chain is cut at every done as usual.
+    """
+    rewards = rewards + gamma * timeout_values
+    adv = torch.zeros_like(rewards)
+    gae = torch.zeros_like(last_values)
+    for t in reversed(range(rewards.shape[0])):
+        next_values = last_values if t == rewards.shape[0] - 1 else values[t + 1]
+        not_done = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_values * not_done - values[t]
+        gae = delta + gamma * lam * not_done * gae
+        adv[t] = gae
+    return adv, adv + values
+
+
+def ppo_clip_loss(log_prob, old_log_prob, adv, clip_eps: float) -> torch.Tensor:
+    """−L^{ppo,i} of eq. 2 for one group: −mean(min(r·Â, clip(r, 1−ε, 1+ε)·Â)), r = π/π_old.
+
+    (eq. 2 prints clip(r, 1+ε, 1−ε); the bounds are meant as [1−ε, 1+ε].)
+    """
+    ratio = (log_prob - old_log_prob).exp()
+    return -torch.min(ratio * adv, ratio.clamp(1.0 - clip_eps, 1.0 + clip_eps) * adv).mean()
+
+
+def l_moment(p: torch.Tensor, z_hat: torch.Tensor) -> torch.Tensor:
+    """Eq. 9: ‖q_ξ(zˢ)/‖q_ξ(zˢ)‖₂ − ẑˢ/‖ẑˢ‖₂‖₂², averaged over the batch (= 2 − 2·cos)."""
+    return (F.normalize(p, dim=-1) - F.normalize(z_hat, dim=-1)).square().sum(-1).mean()
+
+
+def l_mse(z_s: torch.Tensor, z_t: torch.Tensor) -> torch.Tensor:
+    """Eq. 10: ‖zˢ − zᵗ‖₂², averaged over the batch (z_t must come detached)."""
+    return (z_s - z_t).square().sum(-1).mean()
+
+
+def loss_pred(agent: Agent, s_n, a, s_next_n, valid) -> torch.Tensor:
+    """Eq. 5: L_pred(θᵗ, ω) = E‖W_ω(zᵗ_t, s_t[, a_t]) − s_{t+1}‖², over transitions whose next state is real
+    (valid = 0 where the robot was reset). Gradients reach θᵗ and ω only."""
+    z_t = agent.teacher_encoder(s_n)
+    s_hat = agent.world_model(z_t, s_n, a) if agent.wm_sees_action else agent.world_model(z_t, s_n)
+    err = (s_hat - s_next_n).square().sum(-1)
+    return (err * valid).sum() / valid.sum().clamp(min=1.0)
+
+
+def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
+    """Alg. 1 line 16: L_s = L_moment + λ·L_mse (with momentum target), or L_mse alone (w/o MT, CTS).
+
+    z_t is the detached teacher latent. The target branch runs under no_grad: only θˢ and ξ get gradients.
+    """
+    z_s = agent.student_encoder(h_n)
+    out = {"loss_mse": l_mse(z_s, z_t)}
+    if agent.momentum:
+        with torch.no_grad():
+            z_hat = agent.target_encoder(h_n)                                 # ẑˢ = E_θ̂ˢ(o_{t:t-H})
+        out["loss_moment"] = l_moment(agent.predictor(z_s), z_hat)
+        out["loss_student"] = out["loss_moment"] + lam * out["loss_mse"]
+    else:
+        out["loss_student"] = out["loss_mse"]
+    return out
+
+
+@torch.no_grad()
+def ema_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """Eq. 8: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (Alg. 1 prints "(1 − τθˢ)"; eq. 8 is the intended form)."""
+    for p_hat, p in zip(target.parameters(), online.parameters()):
+        p_hat.copy_(tau * p_hat + (1.0 - tau) * p)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Rollout storage: both groups in one buffer, (T, N, ...) tensors, inputs stored normalized
+# ---------------------------------------------------------------------------------------------------------
+class Rollout:
+    """One iteration of experience for all robots; `is_student` (N,) is the group mask."""
+
+    def __init__(self, agent: Agent, num_steps: int, num_envs: int, num_actions: int, device):
+        T, N = num_steps, num_envs
+        z = lambda *shape, dtype=torch.float32: torch.zeros(*shape, dtype=dtype, device=device)
+        self.obs = z(T, N, agent.num_obs)
+        self.hist = z(T, N, agent.history_len, agent.num_obs) if agent.student_encoder is not None else None
+        self.priv = z(T, N, agent.num_privileged) if agent.priv_norm is not None else None
+        self.next_priv = z(T, N, agent.num_privileged) if agent.world_model is not None else None
+        self.actions, self.mean = z(T, N, num_actions), z(T, N, num_actions)
+        self.log_prob, self.values, self.rewards, self.dones = z(T, N), z(T, N), z(T, N), z(T, N)
+        self.timeout_values = z(T, N)                # V(s_final) at time-out steps, else 0
+        self.last_values = z(N)
+        self.log_std = z(num_actions)                # std is state independent and fixed during collection
+        self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
+
+
+class DynaWM:
+    """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std),
+    'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ)."""
+
+    def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
+        self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)
+        alg = self.alg
+        self.is_student = ((torch.arange(num_envs, device=self.device) % alg["student_every"] == 0)
+                           if agent.has_student_group else torch.zeros(num_envs, dtype=torch.bool,
+                                                                       device=self.device))
+        self.env_teacher = (~self.is_student).nonzero().squeeze(1)
+        self.env_student = self.is_student.nonzero().squeeze(1)
+        ppo_enc = agent.student_encoder if agent.method == "robust" else agent.teacher_encoder
+        self.params = {"ppo": [*ppo_enc.parameters(), *agent.actor.parameters()],
+                       "value": list(agent.critic.parameters())}
+        lrs = {"ppo": alg["lr_ppo"], "value": alg["lr_ppo"]}
+        if agent.world_model is not None:
+            self.params["wm"] = [*agent.teacher_encoder.parameters(), *agent.world_model.parameters()]
+            lrs["wm"] = alg["lr_wm"]
+        if agent.has_student_group:
+            self.params["student"] = [*agent.student_encoder.parameters(),
+                                      *(agent.predictor.parameters() if agent.momentum else [])]
+            lrs["student"] = alg["lr_student"]
+        self.optimizers = {k: torch.optim.Adam(p, lr=lrs[k]) for k, p in self.params.items()}
+
+    def _to(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(x, device=self.device)
+
+    @torch.no_grad()
+    def _act_mean(self, o_n, s_n, h_n) -> torch.Tensor:
+        """Mean actions: teachers actor(E_θᵗ(s), o), students actor(E_θˢ(o_hist).detach(), o)."""
+        ag, t, s = self.agent, self.env_teacher, self.env_student
+        mean = torch.empty(o_n.shape[0], ag.actor.log_std.numel(), device=self.device)
+        mean[t] = ag.actor(ag.policy_latent(s_n[t] if s_n is not None else None,
+                                            h_n[t] if h_n is not None else None), o_n[t])
+        if s.numel():
+            mean[s] = ag.actor(ag.student_encoder(h_n[s]), o_n[s])
+        return mean
+
+    @torch.no_grad()
+    def collect(self, env, obs: dict, buf: Rollout = None, on_step=None):
+        """Run num_steps control steps of every robot; returns (buffer, next obs dict).
+
+        Normalizer stats are updated with each step's raw o_t and s_t before normalizing (rsl_rl style).
+        on_step(obs, reward, done, info) is called after each env.step (episode bookkeeping in train.py).
+        """
+        ag, T, N = self.agent, self.alg["num_steps"], env.num_envs
+        buf = buf or Rollout(ag, T, N, env.num_actions, self.device)
+        log_std = ag.actor.log_std.detach()
+        buf.log_std.copy_(log_std)
+        for t in range(T):
+            o, s, h = self._to(obs["obs"]), self._to(obs["privileged"]), self._to(obs["obs_history"])
+            ag.obs_norm.update(o)
+            o_n, h_n = ag.obs_norm(o), ag.obs_norm(h)
+            s_n = None
+            if ag.priv_norm is not None:
+                ag.priv_norm.update(s)
+                s_n = ag.priv_norm(s)
+            mean = self._act_mean(o_n, s_n, h_n)
+            action = mean + log_std.exp() * torch.randn_like(mean)
+            buf.obs[t], buf.mean[t], buf.actions[t] = o_n, mean, action
+            buf.log_prob[t] = gaussian_log_prob(action, mean, log_std)
+            buf.values[t] = ag.value(s_n, h_n)
+            if buf.hist is not None:
+                buf.hist[t] = h_n
+            if buf.priv is not None:
+                buf.priv[t] = s_n
+            buf.terrain_label[t] = env.terrain_label
+            obs, reward, done, info = env.step(action.cpu().numpy())
+            buf.rewards[t], buf.dones[t] = self._to(reward), self._to(done).float()
+            final = self._to(info["final_privileged"])
+            if buf.next_priv is not None:
+                buf.next_priv[t] = ag.priv_norm(final)
+            timeout = self._to(info["time_outs"])
+            if timeout.any():                            # bootstrap time-outs with V(final state)
+                idx = timeout.nonzero().squeeze(1)
+                fin = final[idx]
+                fin_hist = None
+                if ag.method == "robust":                # final history = shifted history + clean final o
+                    fin_hist = torch.cat([h_n[idx, 1:], ag.obs_norm(fin[:, None, :ag.num_obs])], dim=1)
+                buf.timeout_values[t, idx] = ag.value(ag.priv_norm(fin) if ag.priv_norm is not None else None,
+                                                      fin_hist)
+            if on_step is not None:
+                on_step(obs, reward, done, info)
+        s_n = ag.priv_norm(self._to(obs["privileged"])) if ag.priv_norm is not None else None
+        h_n = ag.obs_norm(self._to(obs["obs_history"])) if ag.method == "robust" else None
+        buf.last_values.copy_(ag.value(s_n, h_n))
+        return buf, obs
+
+    def _step(self, name: str, tag: str, loss: torch.Tensor) -> None:
+        """One gradient step of optimizer `name`; stops on a NaN/inf loss before touching any weight."""
+        if not torch.isfinite(loss):
+            raise NonFiniteLoss(f"{tag} is {loss.item()}")
+        opt = self.optimizers[name]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.params[name], self.alg["max_grad_norm"])
+        opt.step()
+
+    def _adapt_lr(self, kl: float) -> None:
+        """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps."""
+        target = self.alg["desired_kl"]
+        if target is None:
+            return
+        lr = self.optimizers["ppo"].param_groups[0]["lr"]
+        if kl > 2.0 * target:
+            lr = max(1e-5, lr / 1.5)
+        elif 0.0 < kl < target / 2.0:
+            lr = min(1e-2, lr * 1.5)
+        for name in ("ppo", "value"):
+            for g in self.optimizers[name].param_groups:
+                g["lr"] = lr
+
+    def update(self, buf: Rollout) -> dict:
+        """Algorithm 1 lines 6-18 on one rollout; returns {log tag: mean value over the minibatches}."""
+        ag, alg = self.agent, self.alg
+        logs = defaultdict(list)
+
+        # ---- Alg. 1 line 6: compute R̂_t and Â_t using GAE ----
+        b_adv, b_returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.timeout_values,
+                                       buf.last_values, alg["gamma"], alg["gae_lambda"])
+        T, N = buf.rewards.shape
+        flat = lambda x: None if x is None else x.reshape(T * N, *x.shape[2:])
+        b_obs, b_hist, b_priv, b_next_priv = flat(buf.obs), flat(buf.hist), flat(buf.priv), flat(buf.next_priv)
+        b_actions, b_mean, b_log_prob = flat(buf.actions), flat(buf.mean), flat(buf.log_prob)
+        b_returns, b_adv = flat(b_returns), flat(b_adv)
+        b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)        # joint normalization of both groups (CTS)
+        b_wm_valid = 1.0 - flat(buf.dones)                           # s_{t+1} of a reset robot is not its successor
+        b_is_student = self.is_student.repeat(T)                     # group mask, row t*N + i
+        b_idx_t, b_idx_s = (~b_is_student).nonzero().squeeze(1), b_is_student.nonzero().squeeze(1)
+        b_zs = None
+        if b_idx_s.numel():                                          # zˢ for L^{ppo,s}: θˢ is fixed until line 14
+            with torch.no_grad():
+                b_zs = torch.zeros(T * N, ag.latent_dim, device=self.device)
+                b_zs[b_idx_s] = ag.student_encoder(b_hist[b_idx_s])
+
+        # ---- Alg. 1 lines 7-13: for each epoch and minibatch ----
+        M = alg["num_minibatches"]
+        for epoch in range(alg["num_epochs"]):
+            perm_t = b_idx_t[torch.randperm(b_idx_t.numel(), device=self.device)].chunk(M)
+            perm_s = b_idx_s[torch.randperm(b_idx_s.numel(), device=self.device)].chunk(M) if b_zs is not None \
+                else [b_idx_s] * M
+            for mb_t, mb_s in zip(perm_t, perm_s):
+                mb = torch.cat([mb_t, mb_s])
+
+                # lines 8-9: world model and teacher encoder, ϖ = (θᵗ, ω) ← ϖ − α_wm ∇L_pred (eq. 5);
+                # the actor-critic is fixed: only θᵗ and ω are in the 'wm' optimizer.
+                if ag.world_model is not None:
+                    L_pred = loss_pred(ag, b_priv[mb], b_actions[mb], b_next_priv[mb], b_wm_valid[mb])
+                    self._step("wm", "loss_pred", L_pred)
+                    logs["loss_pred"].append(L_pred.item())
+
+                # lines 10-11: actor and teacher encoder, ϑ = (θᵗ, θ) on L^{ppo,t} + L^{ppo,s} (eq. 2), each
+                # group averaged over its own samples; students act on the detached zˢ.
+                log_std = ag.actor.log_std
+                mb_z_t = ag.policy_latent(None if b_priv is None else b_priv[mb_t],
+                                          None if b_hist is None else b_hist[mb_t])
+                mb_mean_t = ag.actor(mb_z_t, b_obs[mb_t])
+                lp_t = gaussian_log_prob(b_actions[mb_t], mb_mean_t, log_std)
+                L_ppo_t = ppo_clip_loss(lp_t, b_log_prob[mb_t], b_adv[mb_t], alg["clip_eps"])
+                mb_means = [mb_mean_t]
+                L_ppo = L_ppo_t
+                if b_zs is not None:
+                    mb_mean_s = ag.actor(b_zs[mb_s], b_obs[mb_s])
+                    lp_s = gaussian_log_prob(b_actions[mb_s], mb_mean_s, log_std)
+                    L_ppo_s = ppo_clip_loss(lp_s, b_log_prob[mb_s], b_adv[mb_s], alg["clip_eps"])
+                    L_ppo = L_ppo + L_ppo_s
+                    mb_means.append(mb_mean_s)
+                    logs["loss_ppo_s"].append(L_ppo_s.item())
+                entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
+                with torch.no_grad():                                # KL(π_old ‖ π) for the adaptive α_ppo
+                    new_mean, old_std, new_std = torch.cat(mb_means), buf.log_std.exp(), log_std.exp()
+                    kl = (log_std - buf.log_std + (old_std.square() + (b_mean[mb] - new_mean).square())
+                          / (2 * new_std.square()) - 0.5).sum(-1).mean().item()
+                self._adapt_lr(kl)
+                self._step("ppo", "loss_ppo", L_ppo - alg["entropy_coef"] * entropy)
+                logs["loss_ppo_t"].append(L_ppo_t.item())
+                logs["entropy"].append(entropy.item())
+                logs["approx_kl"].append(kl)
+
+                # line 12: critic φ ← φ − α_ppo ∇L^value (eq. 3), on both groups (see choices)
+                mb_values = ag.value(None if b_priv is None else b_priv[mb],
+                                     None if ag.method != "robust" else b_hist[mb])
+                L_value = (mb_values - b_returns[mb]).square().mean()
+                self._step("value", "loss_value", L_value)
+                logs["loss_value"].append(L_value.item())
+
+        # ---- Alg. 1 lines 14-18: student epochs on D^s ----
+        if b_idx_s.numel():
+            with torch.no_grad():                                    # zᵗ target, detached (θᵗ is fixed here)
+                b_zt_s = ag.teacher_encoder(b_priv[b_idx_s])
+            for epoch in range(alg["student_epochs"]):
+                perm = torch.randperm(b_idx_s.numel(), device=self.device)
+                for mb_pos in perm.chunk(alg["student_minibatches"]):
+                    # line 16: θˢ ← θˢ − β ∇(L_moment + λ·L_mse)   (w/o MT: L_mse alone)
+                    parts = loss_student(ag, b_hist[b_idx_s[mb_pos]], b_zt_s[mb_pos], alg["lambda_mse"])
+                    self._step("student", "loss_student", parts["loss_student"])
+                    for k, v in parts.items():
+                        logs[k].append(v.item())
+                    # line 17: θ̂ˢ ← τθ̂ˢ + (1 − τ)θˢ (eq. 8)
+                    if ag.momentum:
+                        ema_update(ag.target_encoder, ag.student_encoder, alg["tau"])
+
+        out = {k: float(np.mean(v)) for k, v in logs.items()}
+        out["lr_ppo"] = self.optimizers["ppo"].param_groups[0]["lr"]
+        out["action_std"] = ag.actor.log_std.exp().mean().item()
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Checkpoints (format: notes/contract.md)
+# ---------------------------------------------------------------------------------------------------------
+def to_saveable(x):
+    """numpy arrays -> tensors and numpy scalars -> python, recursively (torch.load(weights_only=True) safe)."""
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x).copy())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {k: to_saveable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(to_saveable(v) for v in x)
+    return x
+
+
+def from_saveable(x):
+    """Inverse of to_saveable: tensors -> numpy arrays, recursively."""
+    if isinstance(x, torch.Tensor):
+        return x.numpy()
+    if isinstance(x, dict):
+        return {k: from_saveable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(from_saveable(v) for v in x)
+    return x
+
+
+def make_checkpoint(cfg: dict, agent: Agent, iteration: int, obs_layout, privileged_layout, num_actions: int,
+                    trainer: DynaWM = None, rng: dict = None, env_state: dict = None) -> dict:
+    """The checkpoint dict; without trainer/rng/env_state it is slim (networks, normalizers, config)."""
+    ckpt = {"format_version": FORMAT_VERSION, "config": cfg, "variant": variant_name(cfg),
+            "iteration": int(iteration),
+            "obs_layout": [[str(n), int(k)] for n, k in obs_layout],
+            "privileged_layout": [[str(n), int(k)] for n, k in privileged_layout],
+            "num_actions": int(num_actions),
+            "model": {name: {k: v.detach().cpu() for k, v in m.state_dict().items()}
+                      for name, m in agent.networks().items()}}
+    if trainer is not None:
+        ckpt["optimizer"] = {k: o.state_dict() for k, o in trainer.optimizers.items()}
+    if rng is not None:
+        ckpt["rng"] = rng
+    if env_state is not None:
+        ckpt["env_state"] = to_saveable(env_state)
+    return ckpt
+
+
+def slim_checkpoint(ckpt: dict) -> dict:
+    """A copy for shipping: networks, normalizers, config and layouts, without optimizer, RNG and env state."""
+    return {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng", "env_state")}
+
+
+def save_checkpoint(path: str, ckpt: dict) -> None:
+    """Atomic write: a crash leaves either the old file or the new one, never half of one."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str) -> dict:
+    """torch.load(weights_only=True) with one-line errors for a missing file or a file that is no checkpoint."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, ValueError, OSError) as e:
+        raise ValueError(f"{path} is not a DynaWM checkpoint (torch.load failed: {type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or "format_version" not in ckpt or "model" not in ckpt:
+        raise ValueError(f"{path} is not a DynaWM checkpoint (no format_version/model)")
+    if ckpt["format_version"] != FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {ckpt['format_version']} is not supported "
+                         f"(this code reads format {FORMAT_VERSION})")
+    return ckpt
+
+
+def build_agent(ckpt: dict, device="cpu") -> Agent:
+    """The Agent a checkpoint describes, with its weights and normalizer stats loaded."""
+    cfg = ckpt["config"]
+    num_obs = sum(k for _, k in ckpt["obs_layout"])
+    num_priv = sum(k for _, k in ckpt["privileged_layout"])
+    agent = Agent(cfg, num_obs, num_priv, cfg["env"]["observation"]["history_len"], ckpt["num_actions"])
+    nets = agent.networks()
+    if set(nets) != set(ckpt["model"]):
+        raise ValueError(f"checkpoint networks {sorted(ckpt['model'])} do not match its config "
+                         f"(variant {variant_name(cfg)} needs {sorted(nets)})")
+    for name, m in nets.items():
+        try:
+            m.load_state_dict(ckpt["model"][name])
+        except RuntimeError as e:
+            raise ValueError(f"checkpoint network {name!r} does not match its config: "
+                             f"{str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e}") from None
+    return agent.to(device)
+
+
+def load_checkpoint(path: str, device="cpu") -> tuple:
+    """(cfg, agent in eval mode, raw checkpoint dict) from a file written by train.py (contract API)."""
+    ckpt = read_checkpoint(path)
+    return ckpt["config"], build_agent(ckpt, device).eval(), ckpt
