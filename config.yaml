@@ -3,7 +3,103 @@
 # Unknown keys are errors.
 
 env:
-  # (filled in by env.py author)
+  sim:
+    dt: 0.005                 # s, physics step: 200 Hz (paper §IV)
+    decimation: 4             # physics steps per policy step: 50 Hz policy (paper §IV)
+    nthread: 0                # mujoco.batch threads; 0 = all cores
+    wheel_shape: cylinder     # cylinder | sphere: collision shape of the wheels (README: speed and behaviour)
+  episode_length_s: 20.0      # s
+  control:
+    default_joint_pos: [0.0, -0.5, 1.0, 0.0, 0.0, -0.5, 1.0, 0.0]   # rad, order abad hip knee wheel (L, R)
+    leg_action_scale: 0.25    # rad of leg position target per unit action (TRON1)
+    wheel_action_scale: 10.0  # rad/s of wheel velocity target per unit action (0.8 m/s = 6.3 rad/s)
+    kp_leg: 40.0              # N m / rad (TRON1: 40-42)
+    kd_leg: 2.5               # N m s / rad (TRON1)
+    kd_wheel: 0.8             # N m s / rad, wheels are velocity-controlled, kp 0 (TRON1)
+    torque_limit_leg: 80.0    # N m (TRON1)
+    torque_limit_wheel: 40.0  # N m (TRON1)
+    clip_actions: 10.0        # actions are clipped to +-this before scaling
+  commands:
+    resample_time_s: 10.0     # s between command resamples
+    lin_vel_x: [-0.6, 0.8]    # m/s (Table IV v_xy; v_y is fixed at 0: a wheeled biped cannot strafe)
+    ang_vel_z: [-0.3, 0.3]    # rad/s (Table IV)
+  init:
+    xy_offset: 0.5            # m, spawn uniformly within +-this of the tile origin
+    yaw: [-3.14159, 3.14159]  # rad, spawn heading
+    height_margin: 0.03       # m, spawn this far above the terrain
+  terrain:
+    mode: curriculum          # curriculum (training grid) | flat | stairs (evaluation lanes)
+    horizontal_scale: 0.05    # m between height samples (a riser becomes a ramp this wide)
+    tile_size: 8.0            # m, one tile per (level, type) (legged_gym)
+    border: 5.0               # m of flat ground around the grid
+    num_levels: 10            # rows of difficulty
+    types: [flat, slope, stairs_up, stairs_down, discrete, rough]   # columns (§IV-A's five types; stairs up and down)
+    platform_size: 2.0        # m, flat spawn platform at each tile centre
+    max_slope_deg: 30.0       # deg at the top level (§IV-A: slopes <= 30 deg)
+    step_height: [0.05, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m)
+    step_tread: 0.30          # m (a multiple of horizontal_scale keeps treads exact)
+    max_discrete_height: 0.16 # m at the top level (§IV-A: <= 0.16 m)
+    discrete_num_blocks: 40   # blocks per tile
+    discrete_block_size: [0.4, 1.2]   # m, block side length range
+    max_rough: 0.03           # m, uniform noise at the top level (§IV-A: <= 0.03 m)
+    curriculum: true          # move robots between levels by distance covered
+    init_max_level: 4         # robots start on levels 0..this
+    stairs:                   # mode: stairs (evaluation); robot i runs on lane i % len(lanes)
+      horizontal_scale: 0.01  # m, fine enough that 0.26 / 0.32 / 0.35 m treads are exact
+      lane_width: 2.0         # m
+      border: 2.0             # m
+      run_up: 2.0             # m of flat ground before the first riser
+      start_x: 0.5            # m, spawn x on the run-up
+      landing: 3.0            # m of flat top landing after the last step
+      lanes:
+        - {tread: 0.32, riser: 0.12, num_steps: 10, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0}
+  observation:
+    history_len: 5            # H: student input o_{t:t-H} (CTS re-implementations 5, TRON1 10)
+    scales: {ang_vel: 0.25, joint_vel: 0.05, lin_vel: 2.0, lin_vel_cmd: 2.0, ang_vel_cmd: 0.25, contact_force: 0.01}
+    height_scan: {x: [-0.8, 0.8], y: [-0.5, 0.5], nx: 17, ny: 11}   # m, yaw-aligned grid (legged_gym)
+    noise:
+      enabled: true
+      level: 1.0              # multiplies every noise amplitude below
+      ang_vel: 0.2            # rad/s, uniform half-width
+      gravity: 0.05           # projected gravity units
+      joint_pos: 0.01         # rad
+      joint_vel: 1.5          # rad/s
+  randomization:              # Table IV; drawn afresh at every reset of a robot
+    enabled: true
+    added_base_mass: [-0.1, 1.2]   # kg
+    com_x: [-0.02, 0.02]      # m, base CoM offset
+    com_y: [-0.01, 0.01]      # m
+    com_z: [-0.02, 0.02]      # m
+    friction: [0.1, 1.7]      # coefficient
+    restitution: [0.3, 1.0]   # coefficient of restitution, mapped to MuJoCo's contact damping ratio
+    kp_factor: [0.95, 1.05]   # x kp
+    kd_factor: [0.98, 1.02]   # x kd
+    motor_strength: [0.85, 1.05]   # x PD torque
+    init_joint_factor: [0.5, 1.5]  # x default joint angle at reset
+    nominal_friction: 1.0     # used when randomization is off
+    nominal_restitution: 0.0  # used when randomization is off (critically damped contact)
+  rewards:                    # Table III; each term is weight x value x dt (dt = 0.02 s policy step)
+    tracking_coef: 8.3        # 1/(m/s)^2 in exp(-8.3 ||v - v_cmd||^2)
+    feet_distance_target: 0.28   # m
+    hip_rate_threshold: 0.05  # rad
+    scales:
+      tracking_lin_vel: 7.0
+      tracking_ang_vel: 4.0
+      orientation: -10.0
+      torques: -1.0e-6
+      dof_acc: -2.5e-6
+      action_rate: -0.12
+      action_smoothness: -0.005
+      feet_distance: -0.01
+      no_fly: -0.4
+      joint_pos_bias: -1.2
+      leg_pos_bias: -0.8
+      hip_rate: 0.1
+  termination:
+    contact_bodies: [base, abad_L, thigh_L, shank_L, abad_R, thigh_R, shank_R]   # contact here ends the episode
+    contact_force: 1.0        # N
+    max_tilt: 0.8             # |g_xy| of projected gravity (0.8 = 53 deg)
+    max_qvel: 1000.0          # rad/s or m/s; above this the simulation counts as unstable
 
 algorithm:
   # Variant (§IV-B). train.py --method/--wm/--mt set these; cts/rma/robust need world_model off, momentum_target false.

@@ -1,0 +1,255 @@
+"""Tests of robot.xml and env.py against hand-worked numbers."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+import env as E
+
+
+def make_env(n=8, seed=0, overrides=(), lanes=None):
+    cfg = E.load_config(None, overrides)["env"]
+    if lanes is not None:
+        cfg["terrain"]["stairs"]["lanes"] = lanes
+    return E.WheelLeggedEnv(cfg, n, seed=seed)
+
+
+FLAT = ("env.terrain.mode=flat",)
+LANE = dict(tread=0.32, riser=0.16, num_steps=10, riser_noise=0.0, tread_noise=0.0, lip=0.0)
+
+
+def test_model_names_and_order():
+    m = mujoco.MjModel.from_xml_path(E.ROBOT_XML)
+    joints = [m.joint(i).name for i in range(m.njnt)]
+    assert joints == ["root"] + E.JOINT_NAMES
+    assert [m.actuator(i).name for i in range(m.nu)] == E.JOINT_NAMES
+    assert [m.sensor(i).name for i in range(m.nsensor)] == E.SENSOR_NAMES
+    assert m.opt.timestep == pytest.approx(0.005)
+    assert sum(m.body_mass) == pytest.approx(22.263, abs=1e-3)   # TRON1's masses
+    # default pose: wheels 0.28 m apart, touching the ground, directly under the hips
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.keyframe("home").id)
+    mujoco.mj_forward(m, d)
+    wl, wr = d.body("wheel_L").xpos, d.body("wheel_R").xpos
+    assert abs(wl[1] - wr[1]) == pytest.approx(0.28, abs=1e-9)
+    assert wl[2] == pytest.approx(0.127, abs=1e-3)
+    assert wl[0] == pytest.approx(0.0, abs=1e-9)
+    assert list(m.actuator_ctrlrange[:, 1]) == [80, 80, 80, 40, 80, 80, 80, 40]
+
+
+def test_layout_sizes():
+    e = make_env(4, overrides=FLAT)
+    o = e.reset()
+    assert e.num_obs == sum(s for _, s in e.obs_layout) == 30
+    assert e.num_privileged == sum(s for _, s in e.privileged_layout) == 30 + 3 + 1 + 17 * 11 + 6 + 9
+    assert o["obs"].shape == (4, 30) and o["privileged"].shape == (4, e.num_privileged)
+    assert o["obs_history"].shape == (4, e.history_len, 30)
+
+
+def test_reward_terms_on_hand_built_state():
+    e = make_env(2, overrides=FLAT)
+    e.reset()
+    e.base_lin_vel = np.array([[0.5, 0.1, 0.0], [0.3, 0.0, 0.0]])
+    e.commands = np.array([[0.3, 0.2], [0.3, 0.0]])
+    e.base_ang_vel = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    assert e._reward_tracking_lin_vel() == pytest.approx([math.exp(-8.3 * 0.05), 1.0])
+    assert e._reward_tracking_ang_vel() == pytest.approx([math.exp(-8.3 * 0.04), 1.0])
+    e.projected_gravity = np.array([[0.6, 0.0, -0.8], [0.0, 0.0, -1.0]])
+    assert e._reward_orientation() == pytest.approx([0.6, 0.0])
+    e.wheel_pos_b = np.array([[[0, 0.15, 0], [0, -0.15, 0]], [[0, 0.14, 0], [0, -0.14, 0]]])
+    assert e._reward_feet_distance() == pytest.approx([0.02, 0.0])
+    q = np.tile(e.default_joint_pos, (2, 1))
+    q[0, 1] = 0.25          # hip_L: 0.25 - 0.05 = 0.2 over the threshold; hip_R at default -0.5
+    q[1, 2] += 0.3          # knee_L bent 0.3 rad more
+    e.joint_pos = q
+    assert e._reward_hip_rate() == pytest.approx([0.2, 0.0])
+    assert e._reward_joint_pos_bias() == pytest.approx([0.75, 0.3])
+    assert e._reward_leg_pos_bias() == pytest.approx([0.75, 0.3])
+    e.wheel_contact = np.array([[True, False], [False, False]])
+    assert e._reward_no_fly() == pytest.approx([1.0, 2.0])
+    e.actions = np.ones((2, 8))
+    e.last_actions = np.full((2, 8), 0.5)
+    e.last_last_actions = np.zeros((2, 8))
+    assert e._reward_action_rate() == pytest.approx([2.0, 2.0])          # 8 x 0.5^2
+    assert e._reward_action_smoothness() == pytest.approx([0.0, 0.0])    # 1 - 2 x 0.5 + 0
+    e.torques = np.full((2, 8), 10.0)
+    assert e._reward_torques() == pytest.approx([800.0, 800.0])
+
+
+def test_total_reward_is_weighted_sum_of_logged_terms():
+    e = make_env(4, overrides=FLAT + ("env.randomization.enabled=false",))
+    e.reset()
+    rng = np.random.default_rng(1)
+    total = np.zeros(4)
+    for _ in range(5):
+        before = e.episode_sums.copy()
+        _, r, d, _ = e.step(rng.uniform(-0.3, 0.3, (4, 8)).astype(np.float32))
+        assert not d.any()
+        total += r
+    # episode_sums holds weight x term x dt per term; their sum is the reward
+    assert e.episode_sums.sum(1) == pytest.approx(total, rel=1e-5)
+    # each logged term is its function on the post-step state, times its weight, times dt
+    step_terms = e.episode_sums - before
+    for name in ("orientation", "tracking_lin_vel", "joint_pos_bias"):
+        k = e.reward_terms.index(name)
+        expect = getattr(e, f"_reward_{name}")() * e.reward_scales[name] * 0.02
+        assert step_terms[:, k] == pytest.approx(expect, rel=1e-9)
+
+
+def test_stair_lane_exact_riser_and_tread():
+    lanes = [dict(LANE, tread=t, riser=h) for t in (0.26, 0.32, 0.35) for h in (0.12, 0.20)]
+    e = make_env(len(lanes), overrides=("env.terrain.mode=stairs",), lanes=lanes)
+    T = e.terrain
+    for i, lane in enumerate(lanes):
+        prof = T.heights[:, int(round((T.lane_y[i] - T.y0) / T.hs))]
+        jumps = np.flatnonzero(np.abs(np.diff(prof)) > 1e-6)
+        assert len(jumps) == 10
+        assert np.diff(prof)[jumps] == pytest.approx(np.full(10, lane["riser"]), abs=1e-6)
+        assert np.diff(jumps) * T.hs == pytest.approx(np.full(9, lane["tread"]), abs=1e-9)
+        assert prof.max() == pytest.approx(10 * lane["riser"], abs=1e-5)
+    assert e.stairs_top_x[1] == pytest.approx(2.0 + 10 * 0.26)
+
+
+def test_curriculum_stairs_tile_exact():
+    e = make_env(6)
+    T = e.terrain
+    cfg = e.cfg["terrain"]
+    col = cfg["types"].index("stairs_down")
+    for level in (0, 9):
+        step = cfg["step_height"][0] + (cfg["step_height"][1] - cfg["step_height"][0]) * level / 9
+        assert T.labels[level, col] == pytest.approx(step)
+        ox, oy, _ = T.origins[level, col]
+        n = int(round(cfg["tile_size"] / T.hs))
+        ix = int(round((ox - T.x0) / T.hs))
+        iy0 = int(round((oy - T.y0) / T.hs)) - n // 2
+        prof = T.heights[ix, iy0:iy0 + n]   # a line across the tile through its centre
+        d = np.diff(prof)
+        jumps = np.flatnonzero(np.abs(d) > 1e-6)
+        assert np.abs(d[jumps]) == pytest.approx(np.full(len(jumps), step), abs=1e-5)
+        inner = np.diff(jumps)[np.diff(jumps) < 10]      # treads, not the centre platform
+        assert inner * T.hs == pytest.approx(np.full(len(inner), cfg["step_tread"]))
+    assert T.labels[:, cfg["types"].index("flat")] == pytest.approx(np.zeros(10))
+
+
+def test_no_nan_after_many_random_steps():
+    e = make_env(16, seed=3)
+    o = e.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        o, r, d, info = e.step(rng.uniform(-1, 1, (16, 8)).astype(np.float32))
+        for v in o.values():
+            assert np.isfinite(v).all()
+        assert np.isfinite(r).all() and np.isfinite(info["final_privileged"]).all()
+        assert info["time_outs"].dtype == bool and not (info["time_outs"] & ~d).any()
+    assert o["obs_history"][:, -1] == pytest.approx(o["obs"])
+
+
+def test_randomized_parameters_in_range_and_distinct():
+    e = make_env(64)
+    e.reset()
+    r = e.cfg["randomization"]
+    for name, key in [("friction", "friction"), ("restitution", "restitution"), ("added_mass", "added_base_mass"),
+                      ("motor_strength", "motor_strength"), ("kp_factor", "kp_factor"), ("kd_factor", "kd_factor")]:
+        v = getattr(e, name)
+        assert (v >= r[key][0]).all() and (v <= r[key][1]).all(), name
+        assert len(np.unique(v)) == 64, name
+    for k, key in enumerate(("com_x", "com_y", "com_z")):
+        assert (np.abs(e.com_offset[:, k]) <= r[key][1]).all()
+    # and they reach the simulations: per-robot base mass and wheel friction
+    assert e.batch.expanded("body_mass")[:, e.base_body] == pytest.approx(e.base_mass0 + e.added_mass)
+    wheel = e.model.geom("wheel_L").id
+    assert e.batch.expanded("geom_friction")[:, wheel, 0] == pytest.approx(e.friction)
+
+
+def test_reset_touches_only_named_robots():
+    e = make_env(6, overrides=FLAT)
+    e.reset()
+    for _ in range(5):
+        e.step(np.full((6, 8), 0.1, np.float32))
+    qpos, qvel, cmd = e._qpos.copy(), e._qvel.copy(), e.commands.copy()
+    mass = e.batch.expanded("body_mass").copy()
+    e._reset_robots(np.array([1, 4]))
+    keep = [0, 2, 3, 5]
+    assert np.array_equal(e._qpos[keep], qpos[keep]) and np.array_equal(e._qvel[keep], qvel[keep])
+    assert np.array_equal(e.commands[keep], cmd[keep])
+    assert np.array_equal(e.batch.expanded("body_mass")[keep], mass[keep])
+    assert not np.array_equal(e._qpos[[1, 4]], qpos[[1, 4]])
+    assert (e.episode_step[[1, 4]] == 0).all() and (e.episode_step[keep] == 5).all()
+
+
+def rollout(seed, steps=20, n=6):
+    e = make_env(n, seed=seed)
+    o = e.reset()
+    rng = np.random.default_rng(seed)
+    out = [o["privileged"]]
+    for _ in range(steps):
+        o, r, d, _ = e.step(rng.uniform(-1, 1, (n, 8)).astype(np.float32))
+        out += [o["privileged"], o["obs"], r]
+    return out
+
+
+def test_seeded_rollout_reproducible():
+    a, b, c = rollout(5), rollout(5), rollout(6)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c))
+
+
+def test_state_dict_resumes_exactly():
+    rng = np.random.default_rng(2)
+    acts = rng.uniform(-1, 1, (20, 6, 8)).astype(np.float32)
+    a = make_env(6, seed=1)
+    a.reset()
+    for t in range(10):
+        a.step(acts[t])
+    state = a.state_dict()
+    b = make_env(6, seed=1)          # same config and seed: same terrain
+    b.reset()
+    b.step(acts[0])                  # put it in another state first
+    b.load_state_dict(state)
+    assert np.array_equal(a.get_observations()["obs"], b.get_observations()["obs"])
+    for t in range(10, 20):
+        oa, ra, da, _ = a.step(acts[t])
+        ob, rb, db, _ = b.step(acts[t])
+        assert np.array_equal(oa["privileged"], ob["privileged"]) and np.array_equal(ra, rb)
+        assert np.array_equal(da, db)
+    with pytest.raises(ValueError, match="terrain"):
+        make_env(6, seed=2).load_state_dict(state)
+
+
+def test_unstable_simulation_is_reset_and_counted():
+    a, b = make_env(4, overrides=FLAT), make_env(4, overrides=FLAT)
+    for e in (a, b):
+        e.reset()
+        e.step(np.zeros((4, 8), np.float32))
+    a._qvel[2] = 1e9        # blows up robot 2 only
+    oa, ra, da, ia = a.step(np.zeros((4, 8), np.float32))
+    ob, rb, db, ib = b.step(np.zeros((4, 8), np.float32))
+    assert ia["num_unstable"] == 1 and ib["num_unstable"] == 0
+    assert da[2] and not ia["time_outs"][2] and a.episode_step[2] == 0
+    keep = [0, 1, 3]
+    assert np.array_equal(oa["privileged"][keep], ob["privileged"][keep])
+    assert np.array_equal(ra[keep], rb[keep])
+    assert np.isfinite(oa["privileged"]).all() and ra[2] == 0.0
+    assert np.abs(a._qvel[2]).max() < 1.0      # back at rest
+
+
+def test_bad_config_is_an_error_naming_the_key():
+    with pytest.raises(E.ConfigError, match="env.terrain.foo"):
+        E.load_config(None, ["env.terrain.foo=1"])
+    with pytest.raises(E.ConfigError, match="env.randomization.friction"):
+        E.load_config(None, ["env.randomization.friction=[1.5, 0.2]"])
+    with pytest.raises(E.ConfigError, match="env.rewards.scales.bogus"):
+        E.WheelLeggedEnv({"rewards": {"scales": {"bogus": 1.0}}}, 2)
+    with pytest.raises(E.ConfigError, match="lanes\\[0\\]"):
+        make_env(2, overrides=("env.terrain.mode=stairs",), lanes=[{"tread": 0.3}])
+    with pytest.raises(E.ConfigError, match="not of the form"):
+        E.apply_overrides({}, ["novalue"])
+
+
+def test_restitution_mapping():
+    # e = 0 is a critically damped contact; e/2 = 0.5 rebounds: z = ln 2 / sqrt(pi^2 + ln^2 2)
+    z = E.restitution_to_dampratio(np.array([0.0, 1.0]))
+    assert z[0] == pytest.approx(1.0, abs=1e-2)
+    assert z[1] == pytest.approx(math.log(2) / math.sqrt(math.pi ** 2 + math.log(2) ** 2))
