@@ -7,7 +7,7 @@ env:
     dt: 0.005                 # s, physics step: 200 Hz (paper §IV)
     decimation: 4             # physics steps per policy step: 50 Hz policy (paper §IV)
     nthread: 0                # mujoco.batch threads; 0 = all cores
-    wheel_shape: cylinder     # cylinder | sphere: collision shape of the wheels (README: speed and behaviour)
+    wheel_shape: sphere       # sphere | cylinder: wheel collision shape; sphere is 1.3x faster on a height field (README)
   episode_length_s: 20.0      # s
   control:
     default_joint_pos: [0.0, -0.5, 1.0, 0.0, 0.0, -0.5, 1.0, 0.0]   # rad, order abad hip knee wheel (L, R)
