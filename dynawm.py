@@ -12,6 +12,7 @@ import copy
 import math
 import os
 import pickle
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -536,3 +537,82 @@ def load_checkpoint(path: str, device="cpu") -> tuple:
     """(cfg, agent in eval mode, raw checkpoint dict) from a file written by train.py (contract API)."""
     ckpt = read_checkpoint(path)
     return ckpt["config"], build_agent(ckpt, device).eval(), ckpt
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Benchmark of the learner and the slim-checkpoint tool:  python dynawm.py --bench | --slim IN OUT
+# ---------------------------------------------------------------------------------------------------------
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """Plain float32 n×n matmul throughput on this machine (the reference for the learner's GFLOP/s)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n ** 3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def bench_update(cfg: dict, num_envs: int, num_obs: int, num_privileged: int, history_len: int,
+                 num_actions: int, repeats: int = 2) -> dict:
+    """Time DynaWM.update on a synthetic rollout of the configured size (no env), count its matmul FLOPs
+    with torch's FlopCounterMode, and time the per-step inference that collection adds to the simulation."""
+    from torch.utils.flop_counter import FlopCounterMode
+    agent = Agent(cfg, num_obs, num_privileged, history_len, num_actions)
+    trainer = DynaWM(agent, cfg, num_envs, "cpu")
+    T = cfg["algorithm"]["num_steps"]
+    buf = Rollout(agent, T, num_envs, num_actions, "cpu")
+    for name in ("obs", "hist", "priv", "next_priv", "actions", "mean", "rewards", "values"):
+        x = getattr(buf, name)
+        if x is not None:
+            x.normal_()
+    buf.dones.bernoulli_(0.01)
+    buf.log_prob.copy_(gaussian_log_prob(buf.actions, buf.mean, buf.log_std))
+    trainer.update(buf)                                               # warm-up
+    with FlopCounterMode(display=False) as counter:
+        trainer.update(buf)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        trainer.update(buf)
+    update_s = (time.perf_counter() - t0) / repeats
+    o, s, h = buf.obs[0], buf.priv[0] if buf.priv is not None else None, buf.hist[0] if buf.hist is not None else None
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(T):
+            trainer._act_mean(o, s, h)
+            agent.value(s, h)
+    infer_s = time.perf_counter() - t0
+    flops = counter.get_total_flops()
+    mm = matmul_gflops()
+    return {"variant": variant_name(cfg), "num_envs": num_envs, "samples": T * num_envs,
+            "update_s": round(update_s, 3), "inference_s_per_iteration": round(infer_s, 3),
+            "update_gflop": round(flops / 1e9, 2), "learner_gflops": round(flops / update_s / 1e9, 1),
+            "matmul_gflops": round(mm, 1), "fraction_of_matmul": round(flops / update_s / 1e9 / mm, 3)}
+
+
+def main(argv=None) -> None:
+    """CLI: --bench (learner timing at the configured sizes) or --slim IN OUT (shipping checkpoint)."""
+    import argparse
+    import json
+    from env import load_config
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--bench", action="store_true", help="time one update on a synthetic rollout")
+    p.add_argument("--slim", nargs=2, metavar=("IN", "OUT"), help="write a slim copy of checkpoint IN to OUT")
+    p.add_argument("--config", default="config.yaml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--dims", type=int, nargs=4, default=[30, 236, 5, 8], metavar=("OBS", "PRIV", "H", "ACT"),
+                   help="observation sizes of the synthetic rollout (default: this repo's env)")
+    args = p.parse_args(argv)
+    if args.slim:
+        save_checkpoint(args.slim[1], slim_checkpoint(read_checkpoint(args.slim[0])))
+        print(f"wrote {args.slim[1]}")
+    elif args.bench:
+        cfg = load_config(args.config, args.set)
+        n = args.num_envs or cfg["runner"]["num_envs"]
+        print(json.dumps(bench_update(cfg, n, *args.dims)))
+    else:
+        p.error("nothing to do: give --bench or --slim IN OUT")
+
+
+if __name__ == "__main__":
+    main()

@@ -131,6 +131,7 @@ class Terrain:
 
     def __init__(self, cfg: dict, rng: np.random.Generator):
         self.mode = cfg["mode"]
+        self._min4 = None
         if self.mode == "stairs":
             self._build_stairs(cfg["stairs"], rng)
         elif self.mode in ("curriculum", "flat"):
@@ -248,13 +249,13 @@ class Terrain:
     # -- queries -------------------------------------------------------------------------------
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Terrain height under points (any shape), the minimum of the 2 x 2 surrounding samples."""
-        fx = (x - self.x0) / self.hs
-        fy = (y - self.y0) / self.hs
-        nx, ny = self.heights.shape
-        i = np.clip(np.floor(fx).astype(np.int64), 0, nx - 2)
-        j = np.clip(np.floor(fy).astype(np.int64), 0, ny - 2)
-        h = self.heights
-        return np.minimum(np.minimum(h[i, j], h[i + 1, j]), np.minimum(h[i, j + 1], h[i + 1, j + 1]))
+        if self._min4 is None:   # min over each 2 x 2 block, once: one gather per query point
+            h = self.heights
+            self._min4 = np.minimum(np.minimum(h[:-1, :-1], h[1:, :-1]), np.minimum(h[:-1, 1:], h[1:, 1:]))
+        nx, ny = self._min4.shape
+        i = np.clip(((x - self.x0) / self.hs).astype(np.int64), 0, nx - 1)
+        j = np.clip(((y - self.y0) / self.hs).astype(np.int64), 0, ny - 1)
+        return self._min4.ravel()[i * ny + j]
 
     def add_to_spec(self, spec: mujoco.MjSpec):
         """Add the height field asset and its geom to a robot spec."""
@@ -455,7 +456,7 @@ class WheelLeggedEnv:
         """Reset every robot; return the observation dict."""
         self._reset_robots(np.arange(self.num_envs))
         self._refresh_state()
-        return self._observe(np.arange(self.num_envs))
+        return self._observe(np.arange(self.num_envs), self._height_scan())
 
     def step(self, actions: np.ndarray):
         """Apply actions (N, 8) for one policy step (decimation physics steps).
@@ -506,7 +507,8 @@ class WheelLeggedEnv:
         time_out &= ~terminated
 
         # the final privileged state of every robot, before any reset (timeout bootstrapping, WM targets)
-        final_priv = self._privileged(self._proprio(clean=True))
+        scan = self._height_scan()
+        final_priv = self._privileged(self._proprio(clean=True), scan)
         final_priv[unstable] = 0.0
 
         info = {"time_outs": time_out, "final_privileged": final_priv, "episode": {},
@@ -517,6 +519,7 @@ class WheelLeggedEnv:
             self._update_curriculum(ids)
             self._reset_robots(ids)
             self._refresh_state(ids)
+            scan[ids] = self._height_scan(ids)
 
         resample = np.flatnonzero(self.command_timer >= self.cfg["commands"]["resample_time_s"])
         if len(resample):
@@ -526,7 +529,7 @@ class WheelLeggedEnv:
         self.last_actions = self.actions.copy()
         self.last_joint_vel = self.joint_vel.copy()
         self.last_base_vel_w = self._qvel[:, 0:3].copy()
-        obs = self._observe(ids)
+        obs = self._observe(ids, scan)
         info["terrain_level"] = float(self.terrain_level.mean())
         return obs, reward.astype(np.float32), done, info
 
@@ -580,18 +583,18 @@ class WheelLeggedEnv:
             o = o + self.rng.uniform(-1, 1, o.shape) * self._noise_vec
         return o
 
-    def _height_scan(self):
-        yaw = yaw_of(self.base_quat)
+    def _height_scan(self, ids=slice(None)) -> np.ndarray:
+        """clip(base_z - h - nominal height, -1, 1) on the yaw-aligned grid around the robots ids."""
+        pos = self.base_pos[ids]
+        yaw = yaw_of(self.base_quat[ids])
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         px, py = self.scan_points[:, 0], self.scan_points[:, 1]
-        wx = self.base_pos[:, :1] + c * px - s * py
-        wy = self.base_pos[:, 1:2] + s * px + c * py
-        return self.terrain.height_at(wx, wy)
+        h = self.terrain.height_at(pos[:, :1] + c * px - s * py, pos[:, 1:2] + s * px + c * py)
+        return np.clip(pos[:, 2:3] - h - self.nominal_height, -1.0, 1.0)
 
-    def _privileged(self, proprio_clean) -> np.ndarray:
+    def _privileged(self, proprio_clean, scan) -> np.ndarray:
         sc = self.cfg["observation"]["scales"]
         ground = self.terrain.height_at(self.base_pos[:, 0], self.base_pos[:, 1])
-        scan = np.clip(self.base_pos[:, 2:3] - self._height_scan() - self.nominal_height, -1.0, 1.0)
         dyn = np.concatenate([self.friction[:, None], self.restitution[:, None], self.added_mass[:, None],
                               self.com_offset, self.motor_strength[:, None], self.kp_factor[:, None],
                               self.kd_factor[:, None]], 1)
@@ -604,7 +607,7 @@ class WheelLeggedEnv:
             dyn,                                                                 # 9
         ], 1).astype(np.float32)
 
-    def _observe(self, reset_ids) -> dict:
+    def _observe(self, reset_ids, scan) -> dict:
         clean = self._proprio(clean=True)
         obs = self._proprio(clean=False).astype(np.float32)
         self.obs_history[:, :-1] = self.obs_history[:, 1:]
@@ -612,7 +615,7 @@ class WheelLeggedEnv:
         if len(reset_ids):   # a fresh episode's history is its first observation repeated
             self.obs_history[reset_ids] = obs[reset_ids, None]
         self.last_obs = {"obs": obs, "obs_history": self.obs_history.copy(),
-                         "privileged": self._privileged(clean)}
+                         "privileged": self._privileged(clean, scan)}
         return self.get_observations()
 
     def get_observations(self) -> dict:

@@ -200,70 +200,117 @@ def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
+# Per-step kernels, shared by the array functions and the streaming MotionAccumulator.
+def _smooth_term(q, q1, q2):
+    return ((q - 2.0 * q1 + q2) ** 2).sum(axis=-1)
+
+
+def _power_term(torques, joint_vel):
+    return np.abs(torques * joint_vel).sum(axis=-1)
+
+
+def _acc_term(base_lin_acc):
+    return np.linalg.norm(base_lin_acc, axis=-1)
+
+
 def e_smooth(q, mask) -> np.ndarray:
     """E_smooth: mean over steps of sum_j (q_t - 2 q_{t-1} + q_{t-2})^2 (joint second difference,
     rad^2 per policy step, as in HoST's evaluation). A step counts only when it and its two
     predecessors are all in the mask, so no difference straddles a reset."""
     q = np.asarray(q, dtype=np.float64)
     mask = np.asarray(mask, dtype=bool)
-    d2 = ((q[2:] - 2.0 * q[1:-1] + q[:-2]) ** 2).sum(axis=-1)
-    m = mask[2:] & mask[1:-1] & mask[:-2]
-    return _masked_mean(d2, m)
+    return _masked_mean(_smooth_term(q[2:], q[1:-1], q[:-2]), mask[2:] & mask[1:-1] & mask[:-2])
 
 
 def e_energy(torques, joint_vel, mask) -> np.ndarray:
     """E_engy: mean over steps of sum_j |tau_j * qdot_j| (mechanical joint power, W)."""
-    p = np.abs(np.asarray(torques, dtype=np.float64) * np.asarray(joint_vel, dtype=np.float64))
-    return _masked_mean(p.sum(axis=-1), mask)
+    return _masked_mean(_power_term(np.asarray(torques, dtype=np.float64),
+                                    np.asarray(joint_vel, dtype=np.float64)), mask)
 
 
 def e_acc(base_lin_acc, mask) -> np.ndarray:
     """E_acc: mean over steps of ||a_base|| (base linear acceleration, gravity removed, m/s^2)."""
-    a = np.linalg.norm(np.asarray(base_lin_acc, dtype=np.float64), axis=-1)
-    return _masked_mean(a, mask)
+    return _masked_mean(_acc_term(np.asarray(base_lin_acc, dtype=np.float64)), mask)
+
+
+class MotionAccumulator:
+    """Streaming E_smooth / E_acc / E_engy per robot, equal to the array functions on the whole
+    trajectory, without storing it (an evaluation run has ~10^6 robot-steps)."""
+
+    def __init__(self, num_robots: int):
+        n = num_robots
+        self.sums = {k: np.zeros(n) for k in ("e_smooth", "e_acc", "e_engy")}
+        self.counts = {k: np.zeros(n, dtype=np.int64) for k in self.sums}
+        self._q = [None, None]            # q_{t-1}, q_{t-2}
+        self._m = [np.zeros(n, bool), np.zeros(n, bool)]
+
+    def update(self, q, torques, joint_vel, base_lin_acc, mask) -> None:
+        """Feed one step of (N, J) / (N, 3) data and the (N,) mask of robots whose step counts."""
+        q = np.asarray(q, dtype=np.float64)
+        mask = np.asarray(mask, dtype=bool)
+        for key, value in (("e_acc", _acc_term(np.asarray(base_lin_acc, dtype=np.float64))),
+                           ("e_engy", _power_term(np.asarray(torques, dtype=np.float64),
+                                                  np.asarray(joint_vel, dtype=np.float64)))):
+            self.sums[key] += np.where(mask, value, 0.0)
+            self.counts[key] += mask
+        if self._q[1] is not None:
+            m3 = mask & self._m[0] & self._m[1]
+            self.sums["e_smooth"] += np.where(m3, _smooth_term(q, self._q[0], self._q[1]), 0.0)
+            self.counts["e_smooth"] += m3
+        self._q = [q.copy(), self._q[0]]
+        self._m = [mask.copy(), self._m[0]]
+
+    def result(self) -> dict:
+        """{metric: (N,) per-robot mean, nan where a robot had no counted step}."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return {k: np.where(self.counts[k] > 0, self.sums[k] / np.maximum(self.counts[k], 1), np.nan)
+                    for k in self.sums}
 
 
 # ----------------------------------------------------------------------------------------------
 # Success detection on stair lanes
 # ----------------------------------------------------------------------------------------------
 
-OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_FELL, OUTCOME_STALLED = 0, 1, 2, 3
-OUTCOME_NAMES = {OUTCOME_RUNNING: "running", OUTCOME_SUCCESS: "success",
-                 OUTCOME_FELL: "fell", OUTCOME_STALLED: "stalled"}
+OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_FELL, OUTCOME_STALLED, OUTCOME_LEFT_LANE = 0, 1, 2, 3, 4
+OUTCOME_NAMES = {OUTCOME_RUNNING: "running", OUTCOME_SUCCESS: "success", OUTCOME_FELL: "fell",
+                 OUTCOME_STALLED: "stalled", OUTCOME_LEFT_LANE: "left_lane"}
 
 
 class SuccessDetector:
     """Tracks the first episode of each robot on a stair lane.
 
     Success: the base x passes `goal_x` (on the top landing) before any termination and within
-    `time_limit_steps`. A termination (done that is not a time-out) first is a fall; reaching
-    the time limit (or an env time-out) first is a stall. Once decided, an outcome never changes,
+    `time_limit_steps` (scalar or per robot). A termination (a done that is not a time-out) comes
+    first: a fall. The time limit or an env time-out first: a stall. The base leaving its lane
+    first: left_lane (it would climb a neighbour's stairs). Once decided, an outcome never changes,
     so the env's automatic resets cannot turn a failure into a success.
     """
 
-    def __init__(self, goal_x, time_limit_steps: int):
+    def __init__(self, goal_x, time_limit_steps):
         self.goal_x = np.asarray(goal_x, dtype=np.float64).ravel()
-        self.time_limit_steps = int(time_limit_steps)
         n = self.goal_x.shape[0]
+        self.time_limit_steps = np.broadcast_to(np.asarray(time_limit_steps, dtype=np.int64), (n,))
         self.outcome = np.full(n, OUTCOME_RUNNING, dtype=np.int64)
         self.decided_step = np.full(n, -1, dtype=np.int64)
         self.steps = 0
 
-    def update(self, base_x_before_reset, done, time_outs) -> None:
-        """Feed one policy step: base x at the end of the step (before any reset of a robot that
-        is done), the env's done and time_outs flags."""
-        x = np.asarray(base_x_before_reset, dtype=np.float64).ravel()
+    def update(self, base_x, done, time_outs, off_lane=None) -> None:
+        """Feed one policy step: base x at the end of the step, the env's done and time_outs
+        flags, and optionally (N,) bool "base outside its lane". The x of a robot that is done
+        is not used (the env has already reset it), so post-reset positions are fine."""
+        x = np.asarray(base_x, dtype=np.float64).ravel()
         done = np.asarray(done, dtype=bool).ravel()
         time_outs = np.asarray(time_outs, dtype=bool).ravel()
+        off_lane = np.zeros_like(done) if off_lane is None else np.asarray(off_lane, dtype=bool).ravel()
         self.steps += 1
         open_ = self.outcome == OUTCOME_RUNNING
-        # Order matters within a step: crossing the goal wins over a fall in the same step only
-        # if the robot was not terminated, since a terminated base may have been thrown forward.
         fell = open_ & done & ~time_outs
-        success = open_ & ~fell & (x >= self.goal_x)
-        stalled = open_ & ~fell & ~success & (time_outs | (self.steps >= self.time_limit_steps))
-        for mask, code in ((fell, OUTCOME_FELL), (success, OUTCOME_SUCCESS),
-                           (stalled, OUTCOME_STALLED)):
+        alive = open_ & ~done
+        left = alive & off_lane
+        success = alive & ~left & (x >= self.goal_x)
+        stalled = open_ & ~fell & ~left & ~success & (time_outs | (self.steps >= self.time_limit_steps))
+        for mask, code in ((fell, OUTCOME_FELL), (left, OUTCOME_LEFT_LANE),
+                           (success, OUTCOME_SUCCESS), (stalled, OUTCOME_STALLED)):
             self.outcome[mask] = code
             self.decided_step[mask] = self.steps
 
@@ -278,12 +325,13 @@ class SuccessDetector:
         return self.outcome == OUTCOME_RUNNING
 
 
-def detect_success(base_x, done, time_outs, goal_x, time_limit_steps: int) -> np.ndarray:
+def detect_success(base_x, done, time_outs, goal_x, time_limit_steps, off_lane=None) -> np.ndarray:
     """Outcome codes (N,) for time-major (T, N) trajectories; see SuccessDetector."""
     base_x = np.asarray(base_x, dtype=np.float64)
     det = SuccessDetector(goal_x, time_limit_steps)
     for t in range(base_x.shape[0]):
-        det.update(base_x[t], np.asarray(done)[t], np.asarray(time_outs)[t])
+        det.update(base_x[t], np.asarray(done)[t], np.asarray(time_outs)[t],
+                   None if off_lane is None else np.asarray(off_lane)[t])
     return det.outcome
 
 

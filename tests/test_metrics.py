@@ -221,3 +221,30 @@ def test_import_is_cheap():
             "assert not bad, bad")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     subprocess.run([sys.executable, "-c", code], cwd=root, check=True)
+
+
+def test_motion_accumulator_matches_array_functions():
+    rng = np.random.default_rng(8)
+    T, N, J = 60, 5, 8
+    q = np.cumsum(rng.normal(size=(T, N, J)), axis=0)
+    tau, qd, acc = rng.normal(size=(T, N, J)), rng.normal(size=(T, N, J)), rng.normal(size=(T, N, 3))
+    mask = rng.uniform(size=(T, N)) > 0.2
+    mask[:, 4] = False  # a robot with no counted step
+    acc_ = ev.MotionAccumulator(N)
+    for t in range(T):
+        acc_.update(q[t], tau[t], qd[t], acc[t], mask[t])
+    r = acc_.result()
+    np.testing.assert_allclose(r["e_smooth"], ev.e_smooth(q, mask), rtol=1e-12)
+    np.testing.assert_allclose(r["e_engy"], ev.e_energy(tau, qd, mask), rtol=1e-12)
+    np.testing.assert_allclose(r["e_acc"], ev.e_acc(acc, mask), rtol=1e-12)
+    assert np.isnan(r["e_smooth"][4])
+
+
+def test_success_detector_left_lane_and_per_robot_limits():
+    x = np.stack([np.linspace(0, 8, 100)] * 3, axis=1)
+    zeros = np.zeros((100, 3), bool)
+    off = zeros.copy()
+    off[30:, 0] = True  # robot 0 drifts into the neighbouring lane before the goal
+    # robot 1 reaches x = 6 at step ~75: success with a limit of 90 steps, a stall with 60
+    out = ev.detect_success(x, zeros, zeros, np.full(3, 6.0), np.array([90, 90, 60]), off)
+    assert list(out) == [ev.OUTCOME_LEFT_LANE, ev.OUTCOME_SUCCESS, ev.OUTCOME_STALLED]
