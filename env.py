@@ -204,16 +204,17 @@ class Terrain:
     # -- evaluation staircases -----------------------------------------------------------------
     def _build_stairs(self, cfg, rng):
         """Lanes along y, each: flat run-up, num_steps ascending steps, flat top landing (facing +x)."""
-        hs = self.hs = cfg["horizontal_scale"]
         lanes = cfg["lanes"]
         if not lanes:
             raise ConfigError("env.terrain.stairs.lanes is empty")
         keys = {"tread", "riser", "num_steps", "riser_noise", "tread_noise", "lip"}
-        profiles = []
         for i, lane in enumerate(lanes):
             if set(lane) != keys:
                 bad = sorted(set(lane) ^ keys)
                 raise ConfigError(f"env.terrain.stairs.lanes[{i}]: unknown or missing keys {bad}")
+        hs = self.hs = self._stairs_spacing(cfg)
+        profiles = []
+        for lane in lanes:
             x = cfg["run_up"]
             edges, tops = [x], [0.0]
             for _ in range(lane["num_steps"]):
@@ -247,6 +248,19 @@ class Terrain:
             self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)
             self.labels[0, i] = lane["riser"]
         self.types = [f"lane{i}" for i in range(len(lanes))]
+
+    @staticmethod
+    def _stairs_spacing(cfg) -> float:
+        """The lanes' sample spacing: as configured, or for "auto" the coarsest spacing of at most
+        2.5 cm that every tread, the run-up and the start are whole multiples of (1 cm with noisy
+        treads). Collision cost grows fast with resolution: 0.01 m costs 3x 0.02 m per physics step."""
+        if cfg["horizontal_scale"] != "auto":
+            return float(cfg["horizontal_scale"])
+        if any(lane["tread_noise"] > 0 for lane in cfg["lanes"]):
+            return 0.01
+        mm = [round(v * 1000) for v in [lane["tread"] for lane in cfg["lanes"]] + [cfg["run_up"], cfg["start_x"]]]
+        g = int(np.gcd.reduce(mm))
+        return max(d for d in range(1, 26) if g % d == 0) / 1000
 
     # -- queries -------------------------------------------------------------------------------
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:

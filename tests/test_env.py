@@ -253,3 +253,13 @@ def test_restitution_mapping():
     z = E.restitution_to_dampratio(np.array([0.0, 1.0]))
     assert z[0] == pytest.approx(1.0, abs=1e-2)
     assert z[1] == pytest.approx(math.log(2) / math.sqrt(math.pi ** 2 + math.log(2) ** 2))
+
+
+def test_stairs_auto_spacing_keeps_treads_exact():
+    spacing = E.Terrain._stairs_spacing
+    base = {"horizontal_scale": "auto", "run_up": 2.0, "start_x": 0.5}
+    assert spacing(dict(base, lanes=[dict(LANE, tread=0.32)])) == 0.02
+    assert spacing(dict(base, lanes=[dict(LANE, tread=0.35)])) == 0.025
+    assert spacing(dict(base, lanes=[dict(LANE, tread=0.26), dict(LANE, tread=0.35)])) == 0.01
+    assert spacing(dict(base, lanes=[dict(LANE, tread=0.30, tread_noise=0.005)])) == 0.01
+    assert spacing(dict(base, horizontal_scale=0.05, lanes=[dict(LANE)])) == 0.05
