@@ -7,6 +7,14 @@ torch, mujoco, env.py and matplotlib are imported only inside the functions that
 """
 from __future__ import annotations
 
+import argparse
+import copy
+import json
+import math
+import os
+import sys
+import time
+
 import numpy as np
 
 # ----------------------------------------------------------------------------------------------
@@ -344,3 +352,716 @@ def mean_std(values) -> dict:
         return {"mean": None, "std": None, "n": 0}
     std = float(v.std(ddof=1)) if v.size > 1 else None
     return {"mean": float(v.mean()), "std": std, "n": int(v.size)}
+
+
+# ==============================================================================================
+# Evaluation protocol (the paper states none; see notes/eval_protocol.md)
+# ==============================================================================================
+ROOT = os.path.dirname(os.path.abspath(__file__))
+PAPER_RESULTS = os.path.join(ROOT, "paper_results.json")
+RESULTS_FORMAT = 1
+
+
+def _lane(tread, riser, num_steps, riser_noise=0.0, tread_noise=0.0, lip=0.0) -> dict:
+    return {"tread": float(tread), "riser": float(riser), "num_steps": int(num_steps),
+            "riser_noise": float(riser_noise), "tread_noise": float(tread_noise), "lip": float(lip)}
+
+
+PROTOCOL = {
+    # Table II grid: every (tread, riser) is one lane of straight ascending stairs.
+    "treads_m": [0.26, 0.32, 0.35],
+    "risers_m": [0.12, 0.16, 0.18, 0.20],
+    "num_steps": 10,                 # ascending steps per flight (issue: >= 10)
+    "command_vx_m_s": 0.5,           # fixed forward command, yaw rate 0 (inside Table IV's range)
+    "goal_past_top_m": 0.5,          # success line: this far onto the top landing
+    "time_factor": 2.0,              # time limit = factor x (start-to-goal distance / command)
+    "motion_window_before_m": 0.5,   # motion metrics count from this far before the first riser
+    # Table V style scenes (the paper's real-world tests, commands from §IV-D).
+    "table5": {
+        "irregular_16cm": {"lane": _lane(0.30, 0.16, 10, riser_noise=0.008, tread_noise=0.005, lip=0.01),
+                           "command_vx_m_s": 0.3, "friction": [0.55, 0.75]},
+        "flight_20cm": {"lane": _lane(0.30, 0.20, 13), "command_vx_m_s": 0.2, "friction": [0.2, 0.4]},
+    },
+    # Representation probe (Table I, PCA figure).
+    "probe": {"risers_m": [round(0.02 * k, 2) for k in range(11)], "tread_m": 0.30, "num_steps": 10,
+              "start_before_first_riser_m": 0.3, "window_before_first_riser_m": 0.5,
+              "sample_every_steps": 2, "train_frac": 0.7, "ridge_alpha": 1e-3},
+}
+
+# Checkpoint variant (dynawm.variant_name) -> key of the paper's rows in paper_results.json.
+PAPER_KEYS = {"dynawm-res-mt": "ours", "dynawm-off-mt": "wo_wm", "dynawm-res-nomt": "wo_mt",
+              "rma": "rma", "cts": "cts", "robust": "robust"}
+
+# Randomization ranges neutralized when only friction is drawn (probe, Table V scenes).
+_NEUTRAL_RANGES = {"added_base_mass": 0.0, "com_x": 0.0, "com_y": 0.0, "com_z": 0.0, "kp_factor": 1.0,
+                   "kd_factor": 1.0, "motor_strength": 1.0, "init_joint_factor": 1.0}
+
+
+class EvalError(Exception):
+    """A user-facing failure, printed as one line without a traceback."""
+
+
+def load_paper_results() -> dict:
+    """The paper's published numbers (Tables I, II, V)."""
+    with open(PAPER_RESULTS) as f:
+        return json.load(f)
+
+
+def method_label(variant: str, paper: dict) -> str:
+    """The paper's name for a variant where it has one (e.g. 'Ours (w/o MT)'), else the variant."""
+    key = PAPER_KEYS.get(variant)
+    return paper["methods"][key] if key else variant
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoint, policy and environment
+# ----------------------------------------------------------------------------------------------
+def load_agent(path: str):
+    """(cfg, agent, ckpt) via dynawm.load_checkpoint, with every failure as an EvalError."""
+    import dynawm
+    try:
+        return dynawm.load_checkpoint(path, device="cpu")
+    except (FileNotFoundError, ValueError) as e:
+        raise EvalError(str(e)) from None
+    except (KeyError, TypeError, AttributeError) as e:
+        raise EvalError(f"{path} is not a complete DynaWM checkpoint ({type(e).__name__}: {e})") from None
+
+
+def choose_policy(agent, policy: str | None) -> str:
+    """'student' (deployed: student encoder + actor, §IV-D) unless the variant has no student
+    encoder (rma: teacher with privileged input) or --policy asks otherwise."""
+    if policy is None:
+        policy = "teacher" if agent.student_encoder is None else "student"
+    if policy == "student" and agent.student_encoder is None:
+        raise EvalError(f"method {agent.method!r} has no student encoder; use --policy teacher")
+    if policy == "teacher" and agent.teacher_encoder is None:
+        raise EvalError(f"method {agent.method!r} has no teacher encoder; use --policy student")
+    return policy
+
+
+def make_actor(agent, policy: str):
+    """obs dict -> (N, 8) float32 deterministic actions of the chosen policy."""
+    import torch
+
+    @torch.no_grad()
+    def act(obs: dict) -> np.ndarray:
+        o = torch.from_numpy(obs["obs"])
+        if policy == "teacher":
+            a = agent.act_teacher(torch.from_numpy(obs["privileged"]), o)
+        else:
+            a = agent.act_student(torch.from_numpy(obs["obs_history"]), o)
+        return a.numpy().astype(np.float32)
+
+    return act
+
+
+def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: float, friction=None,
+                  noise: bool = False, randomize: bool = False, overrides=()) -> dict:
+    """The checkpoint's env config turned into an evaluation scene: stairs lanes, fixed forward
+    command, no curriculum; noise and randomization off unless asked; `friction` = [lo, hi] draws
+    only friction (the other randomized parameters held at their nominal values)."""
+    import env as envmod
+    c = copy.deepcopy(cfg_env)
+    c["terrain"]["mode"] = "stairs"
+    c["terrain"]["curriculum"] = False
+    c["terrain"]["stairs"]["lanes"] = copy.deepcopy(lanes)
+    c["commands"]["lin_vel_x"] = [float(command_vx)] * 2
+    c["commands"]["ang_vel_z"] = [0.0, 0.0]
+    c["episode_length_s"] = float(episode_s)
+    c["observation"]["noise"]["enabled"] = bool(noise)
+    r = c["randomization"]
+    r["enabled"] = bool(randomize)
+    if friction is not None:
+        r["friction"] = [float(friction[0]), float(friction[1])]
+        if not randomize:
+            r["enabled"] = True
+            for key, value in r.items():
+                if key == "friction" or not isinstance(value, list):
+                    continue
+                if key == "restitution":
+                    r[key] = [r["nominal_restitution"]] * 2
+                elif key in _NEUTRAL_RANGES:
+                    r[key] = [_NEUTRAL_RANGES[key]] * 2
+                else:  # a new randomized parameter: refuse to guess its nominal value
+                    raise EvalError(f"evaluate.py does not know the nominal value of env.randomization.{key}")
+    if overrides:
+        try:
+            c = envmod.apply_overrides({"env": c}, list(overrides))["env"]
+        except envmod.ConfigError as e:
+            raise EvalError(str(e)) from None
+    return c
+
+
+def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict):
+    """Build the env and check that it is the one the checkpoint was trained for."""
+    import env as envmod
+    try:
+        env = envmod.WheelLeggedEnv(cfg_env, num_envs, seed=seed)
+    except envmod.ConfigError as e:
+        raise EvalError(f"incompatible config: the checkpoint's env config fails here ({e})") from None
+    for name, mine in (("obs_layout", env.obs_layout), ("privileged_layout", env.privileged_layout)):
+        theirs = [(str(n), int(k)) for n, k in ckpt[name]]
+        mine = [(str(n), int(k)) for n, k in mine]
+        if theirs != mine:
+            raise EvalError(f"incompatible config: checkpoint {name} {theirs} (size {sum(k for _, k in theirs)}) "
+                            f"!= env {mine} (size {sum(k for _, k in mine)})")
+    if int(ckpt["num_actions"]) != env.num_actions:
+        raise EvalError(f"incompatible config: checkpoint has {ckpt['num_actions']} actions, env {env.num_actions}")
+    return env
+
+
+def _nominal_distance(cfg_env: dict, lane: dict, start_x: float, goal_past: float) -> float:
+    st = cfg_env["terrain"]["stairs"]
+    treads = lane["num_steps"] * (lane["tread"] + lane["tread_noise"])
+    return st["run_up"] + treads + goal_past - start_x
+
+
+def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agents_per_lane: int,
+               command_vx: float, seed: int, friction=None, noise=False, randomize=False, overrides=(),
+               max_time_s=None, on_step=None) -> dict:
+    """Run agents_per_lane robots on each lane until every robot's first episode is decided.
+
+    Returns per robot: lane index, outcome code, decision time (s), and the motion metrics over the
+    climb window [first riser - motion_window_before_m, goal line], pre-termination steps only.
+    `max_time_s` caps every time limit (--quick). `on_step(env)` is called after every step (video).
+    """
+    p = PROTOCOL
+    v = float(command_vx)
+    start = cfg_env["terrain"]["stairs"]["start_x"]
+    longest = max(_nominal_distance(cfg_env, ln, start, p["goal_past_top_m"]) for ln in lanes)
+    episode_s = p["time_factor"] * longest / v * 1.1 + 1.0  # the env's own time-out never comes first
+    c = scene_env_cfg(cfg_env, lanes, v, episode_s, friction, noise, randomize, overrides)
+    n = len(lanes) * agents_per_lane
+    env = make_env(c, n, seed, ckpt)
+    act = make_actor(agent, policy)
+    obs = env.reset()
+    x0, y0 = env.base_pos[:, 0].copy(), env.base_pos[:, 1].copy()
+    goal = env.stairs_top_x + p["goal_past_top_m"]
+    limit = np.ceil(p["time_factor"] * (goal - x0) / v / env.dt).astype(np.int64)
+    if max_time_s is not None:
+        limit = np.minimum(limit, int(math.ceil(max_time_s / env.dt)))
+    half_lane = c["terrain"]["stairs"]["lane_width"] / 2
+    window_lo = env.stairs_start_x - p["motion_window_before_m"]
+    det = SuccessDetector(goal, limit)
+    motion = MotionAccumulator(n)
+    while not det.finished:
+        active = det.active
+        obs, _, done, info = env.step(act(obs))
+        x = env.base_pos[:, 0]
+        in_window = active & ~done & (x >= window_lo) & (x < goal)
+        motion.update(env.joint_pos, env.torques, env.joint_vel, env.base_lin_acc, in_window)
+        det.update(x, done, info["time_outs"], np.abs(env.base_pos[:, 1] - y0) > half_lane)
+        if on_step is not None:
+            on_step(env)
+    return {"lane": np.arange(n) % len(lanes), "outcome": det.outcome.copy(),
+            "time_s": det.decided_step * env.dt, "motion": motion.result()}
+
+
+def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
+              randomize=False, overrides=(), max_time_s=None) -> dict:
+    """Latents of both encoders on the same steps, on lanes with risers 0-0.20 m and friction
+    from the checkpoint's training range. Samples: every k-th step, robots on the flight
+    (from window_before_first_riser_m before the first riser to the top landing), not done."""
+    import torch
+    pp, p = PROTOCOL["probe"], PROTOCOL
+    lanes = [_lane(pp["tread_m"], r, pp["num_steps"]) for r in pp["risers_m"]]
+    per_lane = max(1, int(round(num_agents / len(lanes))))
+    c0 = copy.deepcopy(cfg_env)
+    c0["terrain"]["stairs"]["start_x"] = c0["terrain"]["stairs"]["run_up"] - pp["start_before_first_riser_m"]
+    v = p["command_vx_m_s"]
+    dist = _nominal_distance(c0, lanes[0], c0["terrain"]["stairs"]["start_x"], p["goal_past_top_m"])
+    dt = c0["sim"]["dt"] * c0["sim"]["decimation"]
+    steps = int(math.ceil(p["time_factor"] * dist / v / dt))
+    if max_time_s is not None:
+        steps = min(steps, int(math.ceil(max_time_s / dt)))
+    c = scene_env_cfg(c0, lanes, v, steps * dt + 1.0, cfg_env["randomization"]["friction"], noise, randomize, overrides)
+    n = len(lanes) * per_lane
+    env = make_env(c, n, seed, ckpt)
+    act = make_actor(agent, policy)
+    obs = env.reset()
+    out = {k: [] for k in ("teacher", "student", "height", "friction", "agent", "step")}
+    for t in range(steps):
+        obs, _, done, _ = env.step(act(obs))
+        if t % pp["sample_every_steps"]:
+            continue
+        x = env.base_pos[:, 0]
+        sel = np.flatnonzero(~done & (x >= env.stairs_start_x - pp["window_before_first_riser_m"])
+                             & (x < env.stairs_top_x))
+        if sel.size == 0:
+            continue
+        with torch.no_grad():
+            if agent.teacher_encoder is not None:
+                out["teacher"].append(agent.teacher_latent(torch.from_numpy(obs["privileged"][sel])).numpy())
+            if agent.student_encoder is not None:
+                out["student"].append(agent.student_latent(torch.from_numpy(obs["obs_history"][sel])).numpy())
+        out["height"].append(env.terrain_label[sel])
+        out["friction"].append(env.friction[sel])
+        out["agent"].append(sel)
+        out["step"].append(np.full(sel.size, t))
+    d = agent.latent_dim
+    res = {k: (np.concatenate(v) if v else np.zeros((0, d) if k in ("teacher", "student") else 0))
+           for k, v in out.items()}
+    for k in ("teacher", "student"):
+        if (agent.teacher_encoder if k == "teacher" else agent.student_encoder) is None:
+            res[k] = None
+    res["num_robots"] = n
+    return res
+
+
+def representation_metrics(samples: dict) -> dict:
+    """Table I metrics of one run's probe samples; None where there are too few samples."""
+    pp = PROTOCOL["probe"]
+    out = {"num_samples": int(len(samples["height"]))}
+    enough = out["num_samples"] >= 10 and len(np.unique(samples["agent"])) >= 2
+    for enc in ("teacher", "student"):
+        z = samples.get(enc)
+        if z is None:
+            continue
+        m = {}
+        for target in ("height", "friction"):
+            y = samples[target]
+            m[target] = {
+                "pc_corr": pc_correlation(z, y) if enough else None,
+                "linear_probe": (linear_probe_r2(z, y, groups=samples["agent"], train_frac=pp["train_frac"],
+                                                 alpha=pp["ridge_alpha"]) if enough else None)}
+        m["effective_rank"] = effective_rank(z) if enough else None
+        m["singular_values"] = singular_values(z).tolist() if enough else None
+        out[enc] = m
+    if samples.get("teacher") is not None and samples.get("student") is not None:
+        rho = cca(samples["student"], samples["teacher"]) if enough else None
+        out["cca"] = {"first": float(rho[0]) if enough else None, "mean": float(rho.mean()) if enough else None,
+                      "all": rho.tolist() if enough else None}
+    return out
+
+
+def _nan(x):
+    return np.nan if x is None else x
+
+
+def aggregate_representation(per_run: list) -> dict:
+    """Mean +- std over runs of every Table I number."""
+    first = per_run[0]
+    out = {"num_samples_per_run": [r["num_samples"] for r in per_run]}
+    for enc in ("teacher", "student"):
+        if enc not in first:
+            continue
+        e = {t: {k: mean_std([_nan(r[enc][t][k]) for r in per_run]) for k in ("pc_corr", "linear_probe")}
+             for t in ("height", "friction")}
+        e["effective_rank"] = mean_std([_nan(r[enc]["effective_rank"]) for r in per_run])
+        spectra = [r[enc]["singular_values"] for r in per_run if r[enc]["singular_values"] is not None]
+        e["singular_values_mean"] = np.mean(spectra, axis=0).tolist() if spectra else None
+        out[enc] = e
+    if "cca" in first:
+        out["cca"] = {k: mean_std([_nan(r["cca"][k]) for r in per_run]) for k in ("first", "mean")}
+    return out
+
+
+def _rate(outcomes: np.ndarray, code: int) -> float:
+    return 100.0 * float(np.mean(outcomes == code)) if outcomes.size else np.nan
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.nanmean(x)) if np.isfinite(x).any() else np.nan
+
+
+def stairs_cell(runs: list, select) -> dict:
+    """Success/failure rates (%) and motion metrics, mean +- std over runs, of the robots that
+    `select(run) -> mask` picks in each run."""
+    cell = {}
+    for code in (OUTCOME_SUCCESS, OUTCOME_FELL, OUTCOME_STALLED, OUTCOME_LEFT_LANE):
+        vals = [_rate(r["outcome"][select(r)], code) for r in runs]
+        cell[OUTCOME_NAMES[code]] = mean_std(vals)
+        if code == OUTCOME_SUCCESS:
+            cell["success_per_run"] = vals
+    for k in ("e_smooth", "e_acc", "e_engy"):
+        cell[k] = mean_std([_nanmean(r["motion"][k][select(r)]) for r in runs])
+    cell["time_to_goal_s"] = mean_std([_nanmean(np.where(r["outcome"] == OUTCOME_SUCCESS, r["time_s"], np.nan)
+                                                [select(r)]) for r in runs])
+    cell["robots_per_run"] = int(select(runs[0]).sum())
+    return cell
+
+
+def grid_lanes() -> list:
+    """Lanes of the Table II grid, tread-major."""
+    return [_lane(t, r, PROTOCOL["num_steps"]) for t in PROTOCOL["treads_m"] for r in PROTOCOL["risers_m"]]
+
+
+def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
+                        noise: bool = False, randomize: bool = False, overrides=(), max_time_s=None, log=print):
+    """Run the whole protocol on one checkpoint. Returns (results dict, probe samples per run).
+
+    `max_time_s` caps every episode (--quick: a smoke test of the pipeline, not the paper's protocol).
+    """
+    cfg, agent, ckpt = load_agent(path)
+    policy = choose_policy(agent, policy)
+    paper = load_paper_results()
+    variant = ckpt["variant"]
+    cfg_env = cfg["env"]
+    kw = dict(noise=noise, randomize=randomize, overrides=overrides, max_time_s=max_time_s)
+    lanes = grid_lanes()
+    grid_runs, t5_runs, probe_runs = [], {k: [] for k in PROTOCOL["table5"]}, []
+    t_start = time.time()
+    for r in range(runs):
+        s = seed + 1000 * r
+        grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s, **kw))
+        log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
+        for name, sc in PROTOCOL["table5"].items():
+            t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents, sc["command_vx_m_s"],
+                                            s + 1, friction=sc["friction"], **kw))
+        log(f"run {r + 1}/{runs}: Table V scenes done ({time.time() - t_start:.0f} s)")
+        probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw))
+        log(f"run {r + 1}/{runs}: representation probe done, {len(probe_runs[-1]['height'])} samples "
+            f"({time.time() - t_start:.0f} s)")
+
+    grid = []
+    for i, ln in enumerate(lanes):
+        cell = stairs_cell(grid_runs, lambda run, i=i: run["lane"] == i)
+        grid.append({"tread": ln["tread"], "riser": ln["riser"], **cell})
+    by_riser = {f"{rz:.2f}": stairs_cell(grid_runs, lambda run, rz=rz: np.isin(
+        run["lane"], [i for i, ln in enumerate(lanes) if ln["riser"] == rz])) for rz in PROTOCOL["risers_m"]}
+    table5 = {}
+    for name, sc in PROTOCOL["table5"].items():
+        table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["lane"].size, bool)),
+                        "lane": sc["lane"], "command_vx_m_s": sc["command_vx_m_s"], "friction": sc["friction"]}
+    rep_runs = [representation_metrics(p) for p in probe_runs]
+    results = {
+        "format_version": RESULTS_FORMAT,
+        "checkpoint": os.path.abspath(path),
+        "variant": variant,
+        "method": agent.method,
+        "method_label": method_label(variant, paper),
+        "paper_key": PAPER_KEYS.get(variant),
+        "iteration": int(ckpt.get("iteration", -1)),
+        "policy": policy,
+        "robot": robot_signature(ckpt),
+        "protocol": {**copy.deepcopy(PROTOCOL), "runs": runs, "agents_per_lane": agents, "seed": seed,
+                     "noise": noise, "randomization": randomize, "overrides": list(overrides),
+                     "max_time_s": max_time_s,
+                     "probe_agents": agents, "policy_dt_s": cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"],
+                     "training_friction_range": cfg_env["randomization"]["friction"]},
+        "success": {"grid": grid, "by_riser": by_riser},
+        "table5": table5,
+        "representation": {**aggregate_representation(rep_runs), "per_run": rep_runs},
+        "wall_time_s": round(time.time() - t_start, 1),
+    }
+    return results, probe_runs
+
+
+def robot_signature(ckpt: dict) -> dict:
+    """What makes two checkpoints the same robot: action/observation interface and actuation."""
+    env_cfg = ckpt["config"]["env"]
+    return {"obs_layout": [[str(n), int(k)] for n, k in ckpt["obs_layout"]],
+            "privileged_layout": [[str(n), int(k)] for n, k in ckpt["privileged_layout"]],
+            "num_actions": int(ckpt["num_actions"]),
+            "control": copy.deepcopy(env_cfg["control"]),
+            "wheel_shape": env_cfg["sim"].get("wheel_shape"),
+            "sim_dt": env_cfg["sim"]["dt"], "decimation": env_cfg["sim"]["decimation"]}
+
+
+def check_same_robot(results_list: list) -> None:
+    """--compare needs one robot: the first differing field is named."""
+    ref = results_list[0]
+    for other in results_list[1:]:
+        for key in ref["robot"]:
+            if ref["robot"][key] != other["robot"].get(key):
+                raise EvalError(f"--compare needs checkpoints of the same robot: '{key}' differs between "
+                                f"{ref['checkpoint']} and {other['checkpoint']}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Output: results.json, tables.md, figures
+# ----------------------------------------------------------------------------------------------
+def _json_default(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def _clean_nan(x):
+    """nan/inf -> None, recursively, so results.json is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _clean_nan(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean_nan(v) for v in x]
+    if isinstance(x, (float, np.floating)) and not np.isfinite(x):
+        return None
+    return x
+
+
+def write_json(path: str, obj) -> None:
+    """Strict JSON (nan written as null)."""
+    with open(path, "w") as f:
+        json.dump(_clean_nan(json.loads(json.dumps(obj, default=_json_default))), f, indent=1)
+
+
+def _fmt(ms: dict | None, digits: int) -> str:
+    if not ms or ms.get("mean") is None:
+        return "–"
+    if ms.get("std") is None:
+        return f"{ms['mean']:.{digits}f}"
+    return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
+
+
+def _fmt_paper(pair, digits: int) -> str:
+    return "–" if pair is None else f"{pair[0]:.{digits}f} ± {pair[1]:.{digits}f}"
+
+
+def _paper_row(paper: dict, *keys):
+    node = paper
+    for k in keys:
+        if not isinstance(node, dict) or k not in node:
+            return None
+        node = node[k]
+    return node
+
+
+def tables_markdown(results_list: list, paper: dict) -> str:
+    """Tables I and II in the paper's layout (mean ± std over runs), plus the collapse
+    diagnostics, the Table V style scenes and motion quality per riser; the paper's published
+    numbers sit in reference columns where the paper has that method."""
+    out = ["# DynaWM evaluation", ""]
+    for r in results_list:
+        pr = r["protocol"]
+        out.append(f"- **{r['method_label']}** (`{r['variant']}`, iteration {r['iteration']}, policy {r['policy']}): "
+                   f"`{r['checkpoint']}`; {pr['runs']} runs x {pr['agents_per_lane']} agents"
+                   + ("; **quick mode: episodes capped at %.0f s, not the paper protocol**" % pr["max_time_s"]
+                      if pr.get("max_time_s") else ""))
+    out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
+            "(paper_results.json); protocol in notes/eval_protocol.md.", ""]
+
+    out += ["## Table I: representations (PCA analysis)", "",
+            "| Target | Encoder | PC-Corr. ↑ | Linear Prob. ↑ | CCA ↑ | Paper PC-Corr. | Paper Linear Prob. | Paper CCA |",
+            "|---|---|---|---|---|---|---|---|"]
+    for target, tname in (("height", "Height"), ("friction", "Friction")):
+        for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
+            for r in results_list:
+                rep = r["representation"]
+                if enc not in rep:
+                    continue
+                cca_ = _fmt(rep.get("cca", {}).get("first"), 2) if enc == "student" else "–"
+                pk = r.get("paper_key")
+                ref = _paper_row(paper, "table1", target, enc, pk) if pk else None
+                ref = ref or {}
+                out.append(f"| {tname} | {ename} ({r['method_label']}) | {_fmt(rep[enc][target]['pc_corr'], 2)} | "
+                           f"{_fmt(rep[enc][target]['linear_probe'], 2)} | {cca_} | "
+                           f"{_fmt_paper(ref.get('pc_corr'), 2)} | {_fmt_paper(ref.get('linear_probe'), 2)} | "
+                           f"{_fmt_paper(ref.get('cca'), 2)} |")
+    out += ["", "CCA: first canonical correlation between student and teacher latents (the paper's "
+            "\"maximum correlation\"); it does not depend on the target, so both blocks show the same value.", ""]
+
+    out += ["## Dimensional-collapse diagnostics (not in the paper)", "",
+            "| Encoder | Effective rank ↑ | CCA first | CCA mean over components ↑ | Top-5 singular values (share of total) | Samples per run |",
+            "|---|---|---|---|---|---|"]
+    for r in results_list:
+        rep = r["representation"]
+        for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
+            if enc not in rep:
+                continue
+            sv = rep[enc]["singular_values_mean"]
+            share = ", ".join(f"{v / sum(sv):.2f}" for v in sv[:5]) if sv and sum(sv) > 0 else "–"
+            c = rep.get("cca", {}) if enc == "student" else {}
+            out.append(f"| {ename} ({r['method_label']}) | {_fmt(rep[enc]['effective_rank'], 2)} | "
+                       f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
+                       f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
+
+    risers = PROTOCOL["risers_m"]
+    out += ["", "## Table II: success rate (%) ↑", "",
+            "| Method | Step width | " + " | ".join(f"{100 * h:.0f} cm" for h in risers) + " | "
+            + " | ".join(f"Paper {100 * h:.0f}" for h in risers) + " |",
+            "|---|---|" + "---|" * (2 * len(risers))]
+    for r in results_list:
+        cells = {(c["tread"], c["riser"]): c for c in r["success"]["grid"]}
+        pk = r.get("paper_key")
+        for tread in sorted(PROTOCOL["treads_m"], reverse=True):  # the paper lists 35, 32, 26 cm
+            ours = [_fmt(cells[(tread, h)]["success"], 1) for h in risers]
+            ref = _paper_row(paper, "table2", "success", pk, f"{100 * tread:.0f}") if pk else None
+            refs = [_fmt_paper(v, 1) for v in ref] if ref else ["–"] * len(risers)
+            out.append(f"| {r['method_label']} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
+                       + " | ".join(refs) + " |")
+
+    out += ["", "## Table V style scenes (simulated; the paper's were on the real robot, 5 trials)", "",
+            "| Scene | Method | Riser (cm) | Friction | Command (m/s) | Success (%) | E_smooth ↓ | E_acc ↓ | E_engy ↓ "
+            "| Paper success | Paper E_smooth |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name in PROTOCOL["table5"]:
+        for r in results_list:
+            sc = r["table5"][name]
+            ln = sc["lane"]
+            pk = r.get("paper_key")
+            ref = _paper_row(paper, "table5", name, pk) if pk else None
+            rs = f"{ref['success'][0]}/{ref['success'][1]}" if ref else "–"
+            re_ = _fmt_paper(ref["e_smooth"], 2) if ref else "–"
+            riser = f"{100 * ln['riser']:.0f}" + (f" ± {100 * ln['riser_noise']:.1f}" if ln["riser_noise"] else "")
+            out.append(f"| {name} | {r['method_label']} | {riser} | U({sc['friction'][0]}, {sc['friction'][1]}) | "
+                       f"{sc['command_vx_m_s']} | {_fmt(sc['success'], 1)} | {_fmt(sc['e_smooth'], 4)} | "
+                       f"{_fmt(sc['e_acc'], 2)} | {_fmt(sc['e_engy'], 1)} | {rs} | {re_} |")
+
+    out += ["", "## Motion quality per riser height (all treads; Fig. \"motion quality\")", "",
+            "| Method | Riser (cm) | Success (%) | Fell (%) | Stalled (%) | Left lane (%) | E_smooth (rad², per step) ↓ "
+            "| E_acc (m/s²) ↓ | E_engy (W) ↓ |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in results_list:
+        for h in risers:
+            c = r["success"]["by_riser"][f"{h:.2f}"]
+            out.append(f"| {r['method_label']} | {100 * h:.0f} | {_fmt(c['success'], 1)} | {_fmt(c['fell'], 1)} | "
+                       f"{_fmt(c['stalled'], 1)} | {_fmt(c['left_lane'], 1)} | {_fmt(c['e_smooth'], 4)} | "
+                       f"{_fmt(c['e_acc'], 2)} | {_fmt(c['e_engy'], 1)} |")
+    out.append("")
+    return "\n".join(out)
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_pca(samples: dict, encoder: str, path: str, title: str, max_points: int = 5000, seed: int = 0) -> None:
+    """PC1 x PC2 scatter of one encoder's probe latents, coloured by height and by friction."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    z = samples[encoder]
+    n = len(samples["height"])
+    if n >= 3:
+        idx = np.random.default_rng(seed).permutation(n)[:max_points]
+        scores, _, var = pca(z, 2)
+        frac = var / max(np.var(z - z.mean(0), axis=0, ddof=1).sum(), 1e-300)
+        for ax, key, cmap, label in ((axes[0], "height", "viridis", "riser height (m)"),
+                                     (axes[1], "friction", "plasma", "friction coefficient")):
+            sc = ax.scatter(scores[idx, 0], scores[idx, 1] if scores.shape[1] > 1 else 0 * idx,
+                            c=samples[key][idx], cmap=cmap, s=4, alpha=0.7)
+            fig.colorbar(sc, ax=ax, label=label)
+            ax.set_xlabel(f"PC1 ({100 * frac[0]:.0f}% var)")
+            ax.set_ylabel(f"PC2 ({100 * frac[1]:.0f}% var)" if len(frac) > 1 else "PC2")
+            r = pc_correlation(z, samples[key])
+            ax.set_title(f"coloured by {key}: PC-Corr {r:.2f}")
+    else:
+        for ax in axes:
+            ax.text(0.5, 0.5, "too few probe samples", ha="center", va="center", transform=ax.transAxes)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _errorbar(ax, xs, cells, key, label, scale=1.0):
+    m = [np.nan if c[key]["mean"] is None else c[key]["mean"] * scale for c in cells]
+    s = [0.0 if c[key]["std"] is None else c[key]["std"] * scale for c in cells]
+    ax.errorbar(xs, m, yerr=s, marker="o", capsize=3, label=label)
+
+
+def plot_success(results_list: list, path: str) -> None:
+    """Success rate against riser height: one line per tread (single method) or per method."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    risers = PROTOCOL["risers_m"]
+    xs = [100 * h for h in risers]
+    if len(results_list) == 1:
+        r = results_list[0]
+        for tread in sorted(PROTOCOL["treads_m"], reverse=True):
+            cells = [next(c for c in r["success"]["grid"] if c["tread"] == tread and c["riser"] == h) for h in risers]
+            _errorbar(ax, xs, cells, "success", f"tread {100 * tread:.0f} cm")
+        ax.set_title(r["method_label"])
+    else:
+        for r in results_list:
+            _errorbar(ax, xs, [r["success"]["by_riser"][f"{h:.2f}"] for h in risers], "success", r["method_label"])
+        ax.set_title("all treads")
+    ax.set_xlabel("riser height (cm)")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-5, 105)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_motion(results_list: list, path: str) -> None:
+    """E_smooth, E_acc, E_engy against riser height, one line per method."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    risers = PROTOCOL["risers_m"]
+    xs = [100 * h for h in risers]
+    for ax, key, ylabel in ((axes[0], "e_smooth", "E_smooth (rad² per step)"), (axes[1], "e_acc", "E_acc (m/s²)"),
+                            (axes[2], "e_engy", "E_engy (W)")):
+        for r in results_list:
+            _errorbar(ax, xs, [r["success"]["by_riser"][f"{h:.2f}"] for h in risers], key, r["method_label"])
+        ax.set_xlabel("riser height (cm)")
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_spectrum(results_list: list, path: str) -> None:
+    """Normalized singular-value spectra of the probe latents (log scale): collapse shows as a
+    spectrum that drops after a few components."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for r in results_list:
+        for enc, style in (("teacher", "--"), ("student", "-")):
+            sv = r["representation"].get(enc, {}).get("singular_values_mean")
+            if sv and sum(sv) > 0:
+                sv = np.asarray(sv)
+                ax.semilogy(np.arange(1, sv.size + 1), sv / sv.sum(), style, marker=".",
+                            label=f"{enc} ({r['method_label']})")
+    ax.set_xlabel("component")
+    ax.set_ylabel("singular value / sum")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_latents(path: str, probe_runs: list) -> None:
+    """DIR/latents.npz: teacher and student latents, height and friction labels, run and agent."""
+    cat = lambda key: np.concatenate([p[key] for p in probe_runs])  # noqa: E731
+    d = probe_runs[0]["teacher"].shape[1] if probe_runs[0]["teacher"] is not None else \
+        probe_runs[0]["student"].shape[1]
+    arrays = {"height": cat("height").astype(np.float32), "friction": cat("friction").astype(np.float32),
+              "run": np.concatenate([np.full(len(p["height"]), i) for i, p in enumerate(probe_runs)]).astype(np.int32),
+              "agent": cat("agent").astype(np.int32), "step": cat("step").astype(np.int32)}
+    for enc in ("teacher", "student"):
+        # a variant without this encoder stores an empty (0, d) array
+        arrays[enc] = (cat(enc).astype(np.float32) if probe_runs[0][enc] is not None
+                       else np.zeros((0, d), np.float32))
+    np.savez_compressed(path, **arrays)
+
+
+def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: bool) -> list:
+    """results.json, tables.md and the PNG figures of one checkpoint; returns the file names."""
+    os.makedirs(out_dir, exist_ok=True)
+    paper = load_paper_results()
+    files = ["results.json", "tables.md", "success_vs_riser.png", "motion_vs_riser.png", "singular_spectrum.png"]
+    write_json(os.path.join(out_dir, "results.json"), results)
+    with open(os.path.join(out_dir, "tables.md"), "w") as f:
+        f.write(tables_markdown([results], paper))
+    plot_success([results], os.path.join(out_dir, "success_vs_riser.png"))
+    plot_motion([results], os.path.join(out_dir, "motion_vs_riser.png"))
+    plot_spectrum([results], os.path.join(out_dir, "singular_spectrum.png"))
+    for enc in ("teacher", "student"):
+        if probe_runs[0][enc] is not None:
+            name = f"pca_{enc}.png"
+            plot_pca(probe_runs[0], enc, os.path.join(out_dir, name),
+                     f"{'Teacher' if enc == 'teacher' else 'Student'} encoder, {results['method_label']} (run 1)")
+            files.append(name)
+    if want_latents:
+        save_latents(os.path.join(out_dir, "latents.npz"), probe_runs)
+        files.append("latents.npz")
+    return files
+
+
+def write_compare(out_dir: str, results_list: list) -> list:
+    """Combined tables (one row per method, paper reference columns) and comparison figures."""
+    check_same_robot(results_list)
+    os.makedirs(out_dir, exist_ok=True)
+    paper = load_paper_results()
+    write_json(os.path.join(out_dir, "results.json"), {"format_version": RESULTS_FORMAT, "methods": results_list})
+    with open(os.path.join(out_dir, "tables.md"), "w") as f:
+        f.write(tables_markdown(results_list, paper))
+    plot_success(results_list, os.path.join(out_dir, "success_vs_riser.png"))
+    plot_motion(results_list, os.path.join(out_dir, "motion_vs_riser.png"))
+    plot_spectrum(results_list, os.path.join(out_dir, "singular_spectrum.png"))
+    return ["results.json", "tables.md", "success_vs_riser.png", "motion_vs_riser.png", "singular_spectrum.png"]
