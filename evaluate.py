@@ -704,7 +704,17 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     t_start = time.time()
     for r in range(runs):
         s = seed + 1000 * r
-        grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s, **kw))
+        # one env per tread: the env picks the coarsest height-field spacing that keeps the
+        # treads exact, and 26/32/35 cm together would force 1 cm (3x slower collisions)
+        parts = []
+        for k, tread in enumerate(PROTOCOL["treads_m"]):
+            sub = [ln for ln in lanes if ln["tread"] == tread]
+            parts.append(run_stairs(agent, policy, ckpt, cfg_env, sub, agents, PROTOCOL["command_vx_m_s"],
+                                    s + 10 * k, **kw))
+            parts[-1]["lane"] = np.asarray([lanes.index(sub[i]) for i in parts[-1]["lane"]])
+        grid_runs.append({key: (np.concatenate([q[key] for q in parts]) if key != "motion" else
+                                {m: np.concatenate([q["motion"][m] for q in parts]) for m in parts[0]["motion"]})
+                          for key in parts[0]})
         log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
         for name, sc in PROTOCOL["table5"].items():
             t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents, sc["command_vx_m_s"],
@@ -1065,3 +1075,380 @@ def write_compare(out_dir: str, results_list: list) -> list:
     plot_motion(results_list, os.path.join(out_dir, "motion_vs_riser.png"))
     plot_spectrum(results_list, os.path.join(out_dir, "singular_spectrum.png"))
     return ["results.json", "tables.md", "success_vs_riser.png", "motion_vs_riser.png", "singular_spectrum.png"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Export for deployment (§IV-D): TorchScript student encoder + actor + normalizer, and policy.json
+# ----------------------------------------------------------------------------------------------
+# What each observation piece is, keyed by env.obs_layout names; the scales come from the config.
+_OBS_PIECES = {
+    "ang_vel": ("base angular velocity in the base frame (gyro), rad/s", "ang_vel"),
+    "projected_gravity": ("gravity unit vector expressed in the base frame (0, 0, -1 when upright)", None),
+    "commands": ("command: forward velocity v_x (m/s), yaw rate omega_z (rad/s)", ("lin_vel_cmd", "ang_vel_cmd")),
+    "leg_joint_pos": ("leg joint positions minus default_joint_pos, rad", None),
+    "joint_vel": ("joint velocities of all joints (wheels included), rad/s", "joint_vel"),
+    "last_actions": ("the policy's previous output after clipping to +-clip_actions (zeros at an episode start)", None),
+}
+
+
+def policy_spec(cfg: dict, ckpt: dict, env) -> dict:
+    """Everything needed to run policy.pt elsewhere, read from the env and the checkpoint config."""
+    import env as envmod
+    ec = cfg["env"]
+    ctl, sc = ec["control"], ec["observation"]["scales"]
+    names = envmod.JOINT_NAMES
+    leg, wheel = [int(i) for i in envmod.LEG], [int(i) for i in envmod.WHEEL]
+    pieces, offset = [], 0
+    for name, size in env.obs_layout:
+        if name not in _OBS_PIECES:
+            raise EvalError(f"export: evaluate.py does not know observation piece {name!r}; update _OBS_PIECES")
+        desc, key = _OBS_PIECES[name]
+        scale = [1.0] * size if key is None else ([float(sc[k]) for k in key] if isinstance(key, tuple)
+                                                  else [float(sc[key])] * size)
+        piece = {"name": name, "offset": offset, "size": size, "scale": scale, "description": desc}
+        if name == "leg_joint_pos":
+            piece["joints"] = [names[i] for i in leg]
+            piece["subtract"] = [float(env.default_joint_pos[i]) for i in leg]
+        if name in ("joint_vel",):
+            piece["joints"] = list(names)
+        pieces.append(piece)
+        offset += size
+    return {
+        "format_version": 1,
+        "variant": ckpt["variant"], "iteration": int(ckpt.get("iteration", -1)),
+        "input": {"name": "obs_history", "shape": [-1, env.history_len, env.num_obs], "dtype": "float32",
+                  "history_len": env.history_len,
+                  "history_order": "oldest first: obs_history[:, -1] is the current o_t, obs_history[:, 0] the "
+                                   "oldest; at an episode start every row holds the first observation",
+                  "normalization": "none needed: policy.pt contains the running-mean/std observation "
+                                   f"normalizer (clip +-{cfg['policy']['obs_clip']}); feed o_t exactly as below",
+                  "trained_with_observation_noise": bool(ec["observation"]["noise"]["enabled"])},
+        "observation": {"size": env.num_obs, "pieces": pieces,
+                        "value": "each entry is scale * (raw quantity - subtract)"},
+        "output": {"name": "action", "shape": [-1, env.num_actions], "dtype": "float32",
+                   "clip": float(ctl["clip_actions"]),
+                   "meaning": {names[i]: ("leg position target: q_target = default_joint_pos + "
+                                          f"{ctl['leg_action_scale']} * clip(a) (rad)") for i in leg}
+                   | {names[i]: f"wheel velocity target: qd_target = {ctl['wheel_action_scale']} * clip(a) (rad/s)"
+                      for i in wheel}},
+        "joint_names": list(names),
+        "default_joint_pos": dict(zip(names, [float(v) for v in env.default_joint_pos])),
+        "action_scale": {"leg_rad": float(ctl["leg_action_scale"]), "wheel_rad_s": float(ctl["wheel_action_scale"])},
+        "pd": {"kp": dict(zip(names, [float(v) for v in env.kp0])), "kd": dict(zip(names, [float(v) for v in env.kd0])),
+               "law": "tau = clip(kp * (q_target - q) + kd * (qd_target - qd), -torque_limit, torque_limit), "
+                      "every physics step with targets held for the whole policy step; legs qd_target = 0, "
+                      "wheels kp = 0"},
+        "torque_limit": dict(zip(names, [float(v) for v in env.torque_limit])),
+        "rates": {"sim_dt_s": float(env.sim_dt), "decimation": int(env.decimation), "control_dt_s": float(env.dt),
+                  "control_hz": round(1.0 / env.dt, 6), "sim_hz": round(1.0 / env.sim_dt, 6)},
+    }
+
+
+def deployed_module(agent):
+    """nn.Module obs_history (B, H, num_obs) -> action (B, 8): normalizer, student encoder, actor."""
+    import torch
+    from torch import nn
+
+    class DeployedPolicy(nn.Module):
+        def __init__(self, norm, encoder, actor):
+            super().__init__()
+            self.norm, self.encoder, self.actor = norm, encoder, actor
+
+        def forward(self, obs_history: torch.Tensor) -> torch.Tensor:
+            h = self.norm(obs_history)
+            # the current o_t is the newest history row (the env's contract: last row == obs)
+            return self.actor(self.encoder(h), h[:, -1])
+
+    return DeployedPolicy(copy.deepcopy(agent.obs_norm), copy.deepcopy(agent.student_encoder),
+                          copy.deepcopy(agent.actor)).cpu().float().eval()
+
+
+def export_policy(path: str, out_dir: str, log=print) -> list:
+    """DIR/policy.pt (TorchScript, CPU) and DIR/policy.json for the checkpoint at `path`."""
+    import warnings
+    import torch
+    cfg, agent, ckpt = load_agent(path)
+    if agent.student_encoder is None:
+        raise EvalError(f"method {agent.method!r} has no student encoder: its policy needs privileged input "
+                        "and cannot be deployed")
+    c = copy.deepcopy(cfg["env"])
+    c["terrain"]["mode"] = "flat"  # only the layouts and actuation are read; flat builds fastest
+    env = make_env(c, 1, 0, ckpt)
+    spec = policy_spec(cfg, ckpt, env)
+    module = deployed_module(agent)
+    example = torch.zeros(1, env.history_len, env.num_obs)
+    os.makedirs(out_dir, exist_ok=True)
+    with warnings.catch_warnings():
+        # torch 2.x marks TorchScript deprecated; it is still what libtorch/C++ deployments load
+        warnings.simplefilter("ignore", DeprecationWarning)
+        with torch.no_grad():
+            traced = torch.jit.trace(module, example)
+        traced.save(os.path.join(out_dir, "policy.pt"))
+    with open(os.path.join(out_dir, "policy.json"), "w") as f:
+        json.dump(spec, f, indent=1)
+    log(f"exported {out_dir}/policy.pt and policy.json ({spec['variant']}, input (B, {env.history_len}, "
+        f"{env.num_obs}) -> action (B, {env.num_actions}))")
+    return ["policy.pt", "policy.json"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Seeing it: offscreen video (mujoco.Renderer) and the interactive viewer
+# ----------------------------------------------------------------------------------------------
+VIDEO_LANES = [_lane(0.32, 0.16, 10), _lane(0.26, 0.20, 10), _lane(0.30, 0.20, 13)]
+_GL_HELP = ("no OpenGL backend for offscreen rendering (MUJOCO_GL={gl}: {err}). Install Mesa's EGL "
+            "(Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri) and run with MUJOCO_GL=egl, or OSMesa "
+            "(apt-get install libosmesa6) with MUJOCO_GL=osmesa")
+
+
+def _write_frames(path: str, frames: list, fps: float, log=print) -> str:
+    """mp4 through the ffmpeg binary when there is one, else an animated GIF beside `path`."""
+    import shutil
+    import subprocess
+    from PIL import Image
+    ffmpeg = shutil.which("ffmpeg")
+    if path.lower().endswith(".mp4") and ffmpeg:
+        h, w, _ = frames[0].shape
+        cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
+               "-r", str(fps), "-i", "-", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", path]
+        subprocess.run(cmd, input=b"".join(f.tobytes() for f in frames), check=True)
+        return path
+    gif = os.path.splitext(path)[0] + ".gif"
+    if path.lower().endswith(".mp4"):
+        log(f"ffmpeg not found: writing {gif} instead of an mp4 (install ffmpeg, e.g. apt-get install ffmpeg, "
+            "for mp4)")
+    images = [Image.fromarray(f).quantize(colors=128) for f in frames]
+    images[0].save(gif, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
+    return gif
+
+
+def _render_model(env, stride_x: int = 2, stride_y: int = 25):
+    """A model for drawing only: robot.xml with the robot geoms exactly as simulated, on a copy of
+    the terrain subsampled along the lanes (y) and slightly across (x). Software GL spends its time
+    on the height field's triangles; the full-resolution one costs ~1 s a frame."""
+    import mujoco
+    import env as envmod
+    spec = mujoco.MjSpec.from_file(envmod.ROBOT_XML)
+    for g in spec.geoms:  # the env may change geoms at build time (e.g. sphere wheels)
+        if g.name:
+            gid = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_GEOM, g.name)
+            if gid >= 0:
+                g.type = mujoco.mjtGeom(int(env.model.geom_type[gid]))
+                g.size = env.model.geom_size[gid].copy()
+    t = env.terrain
+    h = t.heights[::stride_x, ::stride_y]
+    nx, ny = h.shape
+    hx, hy = t.hs * stride_x, t.hs * stride_y
+    lo, elev = float(h.min()), max(float(h.max() - h.min()), 1e-3)
+    hf = spec.add_hfield()
+    hf.name = "terrain_render"
+    hf.nrow, hf.ncol = ny, nx
+    hf.size = [(nx - 1) * hx / 2, (ny - 1) * hy / 2, elev, 1.0]
+    hf.userdata = ((h.T - lo) / elev).ravel().astype(np.float32).tolist()
+    geom = spec.worldbody.add_geom()
+    geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
+    geom.hfieldname = "terrain_render"
+    geom.pos = [t.x0 + (nx - 1) * hx / 2, t.y0 + (ny - 1) * hy / 2, lo]
+    geom.rgba = [0.55, 0.6, 0.65, 1]
+    m = spec.compile()
+    if m.nq != env.model.nq:
+        raise EvalError(f"render model has nq={m.nq}, the simulated one {env.model.nq}")
+    m.vis.headlight.ambient[:] = 0.35
+    m.vis.headlight.diffuse[:] = 0.6
+    return m
+
+
+def render_video(path: str, ckpt_path: str, policy=None, seed: int = 0, max_time_s: float = 30.0,
+                 width: int = 400, height: int = 300, overrides=(), log=print) -> str:
+    """Render one robot on each of VIDEO_LANES side by side, offscreen; returns the file written."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
+    import mujoco
+    cfg, agent, ckpt = load_agent(ckpt_path)
+    policy = choose_policy(agent, policy)
+    frames, renderers, datas, cams = [], [], [], []
+    fps_every = 4  # 12.5 frames/s at the 50 Hz policy: software GL renders ~0.1 s a frame
+
+    def on_step(env):
+        if not renderers:
+            model = _render_model(env)
+            try:
+                renderers.append(mujoco.Renderer(model, height, width))
+            except Exception as e:  # noqa: BLE001 - every GL failure means the same to the user
+                raise EvalError(_GL_HELP.format(gl=os.environ.get("MUJOCO_GL"), err=str(e).splitlines()[0])) \
+                    from None
+            for i in range(env.num_envs):
+                datas.append(mujoco.MjData(model))
+                cam = mujoco.MjvCamera()
+                cam.distance, cam.azimuth, cam.elevation = 3.0, 60.0, -15.0  # from the side, ahead
+                cams.append(cam)
+        on_step.count = getattr(on_step, "count", 0) + 1
+        if on_step.count % fps_every:
+            return
+        model = renderers[0].model
+        row = []
+        for i, (d, cam) in enumerate(zip(datas, cams)):
+            state = env.batch.get_data(i)
+            d.qpos[:], d.qvel[:] = state.qpos, state.qvel
+            mujoco.mj_kinematics(model, d)
+            cam.lookat[:] = d.qpos[:3]
+            renderers[0].update_scene(d, camera=cam)
+            row.append(renderers[0].render())
+        frames.append(np.concatenate(row, axis=1))
+
+    run_stairs(agent, policy, ckpt, cfg["env"], VIDEO_LANES, 1, PROTOCOL["command_vx_m_s"], seed,
+               overrides=overrides, max_time_s=max_time_s, on_step=on_step)
+    if not frames:
+        raise EvalError("no frames rendered: every robot's episode ended in its first step")
+    dt = cfg["env"]["sim"]["dt"] * cfg["env"]["sim"]["decimation"]
+    out = _write_frames(path, frames, 1.0 / (fps_every * dt), log)
+    log(f"wrote {out}: {len(frames)} frames, lanes " + ", ".join(
+        f"{100 * ln['tread']:.0f}x{100 * ln['riser']:.0f} cm x{ln['num_steps']}" for ln in VIDEO_LANES))
+    return out
+
+
+def view(ckpt_path: str, policy=None, seed: int = 0, overrides=()) -> None:
+    """Interactive mujoco.viewer on one robot climbing the 32 x 16 cm lane, in real time, episode
+    after episode until the window is closed."""
+    import mujoco
+    import mujoco.viewer
+    cfg, agent, ckpt = load_agent(ckpt_path)
+    policy = choose_policy(agent, policy)
+    c = scene_env_cfg(cfg["env"], [VIDEO_LANES[0]], PROTOCOL["command_vx_m_s"], 60.0, overrides=overrides)
+    env = make_env(c, 1, seed, ckpt)
+    act = make_actor(agent, policy)
+    obs = env.reset()
+    d = mujoco.MjData(env.model)
+    env.batch.get_data(0, d)
+    mujoco.mj_forward(env.model, d)
+    try:
+        handle = mujoco.viewer.launch_passive(env.model, d)
+    except Exception as e:  # noqa: BLE001 - no display, no GLFW: one message
+        raise EvalError(f"--view needs a display and GLFW ({type(e).__name__}: {e}); use --video offscreen") from None
+    with handle as viewer:
+        while viewer.is_running():
+            t0 = time.time()
+            obs, _, _, _ = env.step(act(obs))
+            env.batch.get_data(0, d)
+            mujoco.mj_forward(env.model, d)
+            viewer.sync()
+            time.sleep(max(0.0, env.dt - (time.time() - t0)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+def _default_out(ckpt_path: str) -> str:
+    stem = os.path.splitext(os.path.basename(ckpt_path))[0]
+    return os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), f"eval-{stem}")
+
+
+def _read_results(path: str) -> dict:
+    try:
+        with open(path) as f:
+            res = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise EvalError(f"cannot read results file {path}: {e}") from None
+    if not isinstance(res, dict) or res.get("format_version") != RESULTS_FORMAT or "robot" not in res:
+        raise EvalError(f"{path} is not a results.json of evaluate.py")
+    return res
+
+
+def _robot_of(path: str) -> dict:
+    """{'checkpoint', 'robot'} of a checkpoint or results.json, for the --compare check."""
+    if path.endswith(".json"):
+        res = _read_results(path)
+        return {"checkpoint": res["checkpoint"], "robot": res["robot"]}
+    import dynawm
+    try:
+        ckpt = dynawm.read_checkpoint(path)
+        return {"checkpoint": os.path.abspath(path), "robot": robot_signature(ckpt)}
+    except (FileNotFoundError, ValueError) as e:
+        raise EvalError(str(e)) from None
+    except (KeyError, TypeError) as e:
+        raise EvalError(f"{path} is not a complete DynaWM checkpoint ({type(e).__name__}: {e})") from None
+
+
+def _results_for(path: str, out_dir: str, a, log) -> dict:
+    """Evaluate a checkpoint into out_dir, or read a results.json written earlier."""
+    if path.endswith(".json"):
+        return _read_results(path)
+    res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
+                                      a.max_time_s, log)
+    files = write_outputs(out_dir, res, probes, a.save_latents)
+    log(f"wrote {out_dir}/: " + ", ".join(files))
+    return res
+
+
+def main(argv=None) -> int:
+    """CLI entry point; returns the exit status."""
+    p = argparse.ArgumentParser(
+        description="Evaluate a DynaWM checkpoint with the paper's protocol (Tables I, II, V, PCA and motion "
+                    "figures), export the deployed policy, or watch it. --export, --video and --view each do "
+                    "only that; without them the evaluation runs.")
+    p.add_argument("checkpoint", nargs="?", help="checkpoint written by train.py")
+    p.add_argument("--out", help="output folder (default: eval-<checkpoint name> beside the checkpoint)")
+    p.add_argument("--runs", type=int, help="independent evaluation runs (paper: 5)")
+    p.add_argument("--agents", type=int, help="robots per stair configuration and per probe (paper: 150)")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke test: 1 run, 2 agents, episodes capped at 4 s (not the paper protocol)")
+    p.add_argument("--policy", choices=("student", "teacher"),
+                   help="default: student (deployed, §IV-D); rma has only the teacher")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", action="store_true", help="observation noise on (default off)")
+    p.add_argument("--randomize", action="store_true", help="domain randomization on (default off)")
+    p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
+                   help="override the evaluation env config, e.g. --set env.sim.nthread=2")
+    p.add_argument("--save-latents", action="store_true", help="also write DIR/latents.npz")
+    p.add_argument("--export", metavar="DIR", help="write DIR/policy.pt (TorchScript) and DIR/policy.json")
+    p.add_argument("--video", metavar="FILE.mp4", help="render evaluation episodes offscreen")
+    p.add_argument("--view", action="store_true", help="open the interactive MuJoCo viewer")
+    p.add_argument("--compare", nargs="+", metavar="CKPT",
+                   help="evaluate several checkpoints (or read their results.json) into one table")
+    a = p.parse_args(argv)
+    if a.runs is not None and a.runs < 1 or a.agents is not None and a.agents < 1:
+        p.error("--runs and --agents must be >= 1")
+    a.max_time_s = 4.0 if a.quick else None
+    a.runs = a.runs or (1 if a.quick else 5)
+    a.agents = a.agents or (2 if a.quick else 150)
+    if a.video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    import torch
+    # batch-1..2000 MLPs gain nothing from intra-op threads, and their spin-waits fight the physics
+    # threads for the cores (measured: 2.7 ms per tiny matmul on a busy 2-core machine)
+    torch.set_num_threads(1)
+    try:
+        if a.compare:
+            out = a.out or "compare"
+            check_same_robot([_robot_of(path) for path in a.compare])  # before hours of evaluation
+            results = []
+            for i, path in enumerate(a.compare):
+                sub = os.path.join(out, f"{i}-{os.path.splitext(os.path.basename(path))[0]}")
+                results.append(_results_for(path, sub, a, log))
+            files = write_compare(out, results)
+            log(f"wrote {out}/: " + ", ".join(files))
+            return 0
+        if not a.checkpoint:
+            p.error("a checkpoint is required (or --compare CKPT ...)")
+        actions = False
+        if a.export:
+            export_policy(a.checkpoint, a.export, log)
+            actions = True
+        if a.video:
+            render_video(a.video, a.checkpoint, a.policy, a.seed, overrides=a.set, log=log)
+            actions = True
+        if a.view:
+            view(a.checkpoint, a.policy, a.seed, a.set)
+            actions = True
+        if not actions:
+            _results_for(a.checkpoint, a.out or _default_out(a.checkpoint), a, log)
+        return 0
+    except EvalError as e:
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("evaluate.py: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
