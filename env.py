@@ -845,11 +845,19 @@ class WheelLeggedEnv:
 # Benchmark: raw Batch.step with a fixed PD law vs the full env.step, same model, same process.
 # ----------------------------------------------------------------------------------------------
 def bench(num_envs: int, seconds: float, overrides=()) -> dict:
-    """Robot control steps per second of raw physics and of env.step with random actions."""
+    """Robot control steps per second of raw physics and of env.step with random actions.
+
+    Random actions topple a robot within about 0.5 s, and env.step then resets it; a fallen robot
+    lying on the ground has several times the contacts of a standing one. So that both loops simulate
+    the same mix of standing and falling robots, the raw loop (a fixed PD law holding the default
+    pose, which cannot balance) restarts every robot from the home pose each 0.5 s, untimed.
+    """
     cfg = load_config(None, overrides)["env"]
     env = WheelLeggedEnv(cfg, num_envs, seed=0)
     env.reset()
     rng = np.random.default_rng(0)
+    home = np.repeat(env.model.keyframe("home").id, num_envs)
+    start = env._qpos.copy()
 
     def raw_step():
         for _ in range(env.decimation):
@@ -859,20 +867,42 @@ def bench(num_envs: int, seconds: float, overrides=()) -> dict:
                                    -env.torque_limit, env.torque_limit)
             env.batch.step()
 
-    def timed(fn):
-        fn()
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            fn()
-            n += 1
-        return n * num_envs / (time.perf_counter() - t0)
+    def restart():
+        env.batch.reset(keyframe=home, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
+        env._qpos[:] = start
+        env.batch.forward()
 
+    def timed(fn, restart_every=None):
+        fn()
+        n, busy = 0, 0.0
+        while busy < seconds:
+            if restart_every and n % restart_every == 0:
+                restart()
+            t0 = time.perf_counter()
+            fn()
+            busy += time.perf_counter() - t0
+            n += 1
+        return n * num_envs / busy
+
+    # time spent inside Batch.step during env.step: the share of env.step that is physics, whatever
+    # the states; the rest is our numpy (observations, rewards, PD, resets)
+    physics = [0.0]
+    physics_step = env._physics_step
+
+    def timed_physics_step(failed):
+        t0 = time.perf_counter()
+        out = physics_step(failed)
+        physics[0] += time.perf_counter() - t0
+        return out
+
+    env._physics_step = timed_physics_step
     actions = lambda: rng.uniform(-1, 1, (num_envs, 8)).astype(np.float32)  # noqa: E731
+    t0 = time.perf_counter()
     env_sps = timed(lambda: env.step(actions()))
-    env.reset()
-    raw_sps = timed(raw_step)
+    physics_share = physics[0] / (time.perf_counter() - t0)
+    raw_sps = timed(raw_step, restart_every=int(round(0.5 / env.dt)))
     return {"num_envs": num_envs, "raw_steps_per_s": round(raw_sps), "env_steps_per_s": round(env_sps),
-            "ratio": round(env_sps / raw_sps, 3)}
+            "ratio": round(env_sps / raw_sps, 3), "env_physics_share": round(physics_share, 3)}
 
 
 if __name__ == "__main__":
