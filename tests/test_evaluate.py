@@ -1,0 +1,206 @@
+"""evaluate.py end to end: --quick outputs, export round trip, policy.json against the env, bad input."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import dynawm  # noqa: E402
+import env as E  # noqa: E402
+import evaluate as ev  # noqa: E402
+
+RESULT_KEYS = {"format_version", "checkpoint", "variant", "method", "method_label", "paper_key", "iteration",
+               "policy", "robot", "protocol", "success", "table5", "representation", "wall_time_s"}
+CELL_KEYS = {"success", "success_per_run", "fell", "stalled", "left_lane", "e_smooth", "e_acc", "e_engy",
+             "time_to_goal_s", "robots_per_run"}
+
+
+def _run(args, timeout=300):
+    # one intra-op thread: on a busy 2-core machine torch's thread pool makes tiny networks 4x slower
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                          env=env)
+
+
+@pytest.fixture(scope="module")
+def trained_ckpt(tmp_path_factory):
+    """A checkpoint from a real 2-iteration training run with tiny settings."""
+    run_dir = tmp_path_factory.mktemp("train")
+    r = _run(["train.py", "--iterations", "2", "--num-envs", "16", "--seed", "0", "--device", "cpu",
+              "--run-dir", str(run_dir), "--set", "algorithm.num_steps=8", "--no-progress"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    path = os.path.join(run_dir, "checkpoints", "last.pt")
+    assert os.path.isfile(path), f"train.py wrote no checkpoints/last.pt under {run_dir}"
+    return path
+
+
+@pytest.fixture(scope="module")
+def quick_out(trained_ckpt, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    r = _run(["evaluate.py", trained_ckpt, "--quick", "--save-latents", "--out", str(out)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def test_quick_writes_every_output_with_documented_keys(quick_out):
+    names = {"results.json", "tables.md", "success_vs_riser.png", "motion_vs_riser.png", "singular_spectrum.png",
+             "pca_teacher.png", "pca_student.png", "latents.npz"}
+    assert names <= set(os.listdir(quick_out))
+    for n in names:
+        assert os.path.getsize(quick_out / n) > 100, n
+    res = json.loads((quick_out / "results.json").read_text())
+    assert RESULT_KEYS <= set(res)
+    assert res["variant"] == "dynawm-res-mt" and res["policy"] == "student" and res["paper_key"] == "ours"
+    grid = res["success"]["grid"]
+    assert sorted((c["tread"], c["riser"]) for c in grid) == sorted(
+        (t, h) for t in (0.26, 0.32, 0.35) for h in (0.12, 0.16, 0.18, 0.20))
+    for cell in grid + list(res["success"]["by_riser"].values()) + list(res["table5"].values()):
+        assert CELL_KEYS <= set(cell)
+        total = sum(cell[k]["mean"] for k in ("success", "fell", "stalled", "left_lane"))
+        assert total == pytest.approx(100.0)  # every robot gets exactly one outcome
+    assert set(res["table5"]) == {"irregular_16cm", "flight_20cm"}
+    rep = res["representation"]
+    for enc in ("teacher", "student"):
+        for target in ("height", "friction"):
+            assert set(rep[enc][target]) == {"pc_corr", "linear_probe"}
+        assert rep[enc]["effective_rank"]["mean"] is not None
+        assert len(rep[enc]["singular_values_mean"]) == 32
+    assert set(rep["cca"]) == {"first", "mean"}
+    assert 0.0 <= rep["cca"]["mean"]["mean"] <= rep["cca"]["first"]["mean"] <= 1.0
+    assert res["protocol"]["runs"] == 1 and res["protocol"]["max_time_s"] == 4.0
+
+    lat = np.load(quick_out / "latents.npz")
+    assert set(lat.files) == {"teacher", "student", "height", "friction", "run", "agent", "step"}
+    n = lat["height"].shape[0]
+    assert n == sum(rep["num_samples_per_run"]) > 0
+    assert lat["teacher"].shape == lat["student"].shape == (n, 32)
+    risers = np.array(ev.PROTOCOL["probe"]["risers_m"])
+    assert np.abs(lat["height"][:, None] - risers[None]).min(axis=1).max() < 1e-6  # labels = lane risers
+    lo, hi = res["protocol"]["training_friction_range"]
+    assert np.all((lat["friction"] >= lo - 1e-6) & (lat["friction"] <= hi + 1e-6))
+    assert np.ptp(lat["friction"]) > 0  # friction really is drawn in the probe
+
+    md = (quick_out / "tables.md").read_text()
+    assert "## Table I" in md and "## Table II" in md and "## Table V" in md
+    assert md.count("| Ours | ") >= 3 + 4  # 3 Table II rows + 4 motion rows
+    assert "98.0 ± 1.4" in md  # the paper's reference column
+
+
+def test_compare_from_results_json(quick_out, tmp_path):
+    res = str(quick_out / "results.json")
+    r = _run(["evaluate.py", "--compare", res, res, "--out", str(tmp_path)])
+    assert r.returncode == 0, r.stderr
+    md = (tmp_path / "tables.md").read_text()
+    assert md.count("| Ours | 35 cm |") == 2  # one row per method
+    assert len(json.loads((tmp_path / "results.json").read_text())["methods"]) == 2
+
+
+def _rollout_histories(ckpt_path, steps=40):
+    cfg, agent, ckpt = dynawm.load_checkpoint(ckpt_path)
+    c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
+    env = ev.make_env(c, 4, 0, ckpt)
+    act = ev.make_actor(agent, "student")
+    obs = env.reset()
+    hist = []
+    for _ in range(steps):
+        obs, _, _, _ = env.step(act(obs))
+        hist.append(obs["obs_history"])
+    return agent, np.concatenate(hist)
+
+
+def test_export_round_trip_in_fresh_process(trained_ckpt, tmp_path):
+    r = _run(["evaluate.py", trained_ckpt, "--export", str(tmp_path)])
+    assert r.returncode == 0, r.stderr
+    agent, hist = _rollout_histories(trained_ckpt)
+    rng = np.random.default_rng(0)
+    inputs = np.concatenate([hist, rng.normal(size=(16,) + hist.shape[1:]).astype(np.float32)])
+    with torch.no_grad():
+        expected = agent.act_student(torch.from_numpy(inputs), torch.from_numpy(inputs[:, -1])).numpy()
+    np.save(tmp_path / "inputs.npy", inputs)
+    code = ("import sys, numpy as np, torch; d = sys.argv[1]; "
+            "m = torch.jit.load(d + '/policy.pt'); "
+            "np.save(d + '/out.npy', m(torch.from_numpy(np.load(d + '/inputs.npy'))).detach().numpy())")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = np.load(tmp_path / "out.npy")
+    assert got.shape == expected.shape == (inputs.shape[0], 8)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert np.abs(expected).max() > 0  # a real action, not zeros
+    spec = json.loads((tmp_path / "policy.json").read_text())
+    assert spec["input"]["shape"][1:] == list(inputs.shape[1:])
+
+
+def test_policy_json_rebuilds_the_env_observation(trained_ckpt, tmp_path):
+    cfg, agent, ckpt = dynawm.load_checkpoint(trained_ckpt)
+    c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
+    env = ev.make_env(c, 3, 1, ckpt)
+    spec = ev.policy_spec(cfg, ckpt, env)
+    env.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        obs, _, _, _ = env.step(rng.uniform(-1, 1, (3, 8)).astype(np.float32))
+    names = spec["joint_names"]
+    raw = {"ang_vel": env.base_ang_vel, "projected_gravity": env.projected_gravity, "commands": env.commands,
+           "joint_vel": env.joint_vel, "last_actions": env.actions}
+    rebuilt = np.zeros_like(obs["obs"])
+    for p in spec["observation"]["pieces"]:
+        if p["name"] == "leg_joint_pos":
+            value = env.joint_pos[:, [names.index(j) for j in p["joints"]]] - np.array(p["subtract"])
+        else:
+            value = raw[p["name"]]
+        rebuilt[:, p["offset"]:p["offset"] + p["size"]] = np.array(p["scale"]) * value
+    np.testing.assert_allclose(rebuilt, obs["obs"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(obs["obs_history"][:, -1], obs["obs"])  # newest row last, as documented
+    assert spec["rates"]["control_hz"] == pytest.approx(50.0)
+    assert spec["torque_limit"]["wheel_L"] == cfg["env"]["control"]["torque_limit_wheel"]
+
+
+def _one_line_error(r, needle):
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_bad_input_fails_with_one_line(trained_ckpt, tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    _one_line_error(_run(["evaluate.py", str(junk), "--quick", "--out", str(tmp_path / "o")]), "not a DynaWM checkpoint")
+
+    ckpt = torch.load(trained_ckpt, weights_only=True)
+    ckpt["config"]["env"]["observation"]["height_scan"]["nx"] = 15  # the env now gives 22 fewer inputs
+    bad_cfg = tmp_path / "other_obs.pt"
+    torch.save(ckpt, bad_cfg)
+    _one_line_error(_run(["evaluate.py", str(bad_cfg), "--quick", "--out", str(tmp_path / "o")]),
+                    "incompatible config")
+
+    ckpt = torch.load(trained_ckpt, weights_only=True)
+    ckpt["config"]["env"]["control"]["torque_limit_leg"] = 60.0
+    other_robot = tmp_path / "other_robot.pt"
+    torch.save(ckpt, other_robot)
+    _one_line_error(_run(["evaluate.py", "--compare", trained_ckpt, str(other_robot), "--out", str(tmp_path / "c")]),
+                    "same robot")
+
+
+def test_policy_choice_per_method():
+    cfg = E.load_config()
+    env = E.WheelLeggedEnv({**cfg["env"], "terrain": {**cfg["env"]["terrain"], "mode": "flat"}}, 1)
+    dims = (env.num_obs, env.num_privileged, env.history_len, env.num_actions)
+
+    def agent(method):
+        c = E.apply_overrides(cfg, [f"algorithm.method={method}", "algorithm.world_model='off'",
+                                    "algorithm.momentum_target=false"])
+        return dynawm.Agent(c, *dims)
+
+    assert ev.choose_policy(agent("rma"), None) == "teacher"
+    assert ev.choose_policy(agent("robust"), None) == "student"
+    assert ev.choose_policy(agent("cts"), None) == "student"
+    with pytest.raises(ev.EvalError, match="no student encoder"):
+        ev.choose_policy(agent("rma"), "student")
+    with pytest.raises(ev.EvalError, match="no teacher encoder"):
+        ev.choose_policy(agent("robust"), "teacher")
