@@ -455,16 +455,27 @@ def make_actor(agent, policy: str):
     return act
 
 
+def stairs_scene() -> dict:
+    """The evaluation stairs layout (lane width, run-up, start, landing, sample spacing): the env's
+    current defaults, so that every checkpoint is tested on the same stairs whatever its config."""
+    import env as envmod
+    return copy.deepcopy(envmod.default_env_config()["terrain"]["stairs"])
+
+
 def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: float, friction=None,
-                  noise: bool = False, randomize: bool = False, overrides=()) -> dict:
+                  noise: bool = False, randomize: bool = False, overrides=(), start_x=None) -> dict:
     """The checkpoint's env config turned into an evaluation scene: stairs lanes, fixed forward
     command, no curriculum; noise and randomization off unless asked; `friction` = [lo, hi] draws
-    only friction (the other randomized parameters held at their nominal values)."""
+    only friction (the other randomized parameters held at their nominal values); `start_x`
+    moves the spawn point along the run-up."""
     import env as envmod
     c = copy.deepcopy(cfg_env)
     c["terrain"]["mode"] = "stairs"
     c["terrain"]["curriculum"] = False
+    c["terrain"]["stairs"] = stairs_scene()
     c["terrain"]["stairs"]["lanes"] = copy.deepcopy(lanes)
+    if start_x is not None:
+        c["terrain"]["stairs"]["start_x"] = float(start_x)
     c["commands"]["lin_vel_x"] = [float(command_vx)] * 2
     c["commands"]["ang_vel_z"] = [0.0, 0.0]
     c["episode_length_s"] = float(episode_s)
@@ -510,10 +521,9 @@ def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict):
     return env
 
 
-def _nominal_distance(cfg_env: dict, lane: dict, start_x: float, goal_past: float) -> float:
-    st = cfg_env["terrain"]["stairs"]
+def _nominal_distance(scene: dict, lane: dict, start_x: float, goal_past: float) -> float:
     treads = lane["num_steps"] * (lane["tread"] + lane["tread_noise"])
-    return st["run_up"] + treads + goal_past - start_x
+    return scene["run_up"] + treads + goal_past - start_x
 
 
 def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agents_per_lane: int,
@@ -527,8 +537,8 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
     """
     p = PROTOCOL
     v = float(command_vx)
-    start = cfg_env["terrain"]["stairs"]["start_x"]
-    longest = max(_nominal_distance(cfg_env, ln, start, p["goal_past_top_m"]) for ln in lanes)
+    scene = stairs_scene()
+    longest = max(_nominal_distance(scene, ln, scene["start_x"], p["goal_past_top_m"]) for ln in lanes)
     episode_s = p["time_factor"] * longest / v * 1.1 + 1.0  # the env's own time-out never comes first
     c = scene_env_cfg(cfg_env, lanes, v, episode_s, friction, noise, randomize, overrides)
     n = len(lanes) * agents_per_lane
@@ -566,15 +576,16 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
     pp, p = PROTOCOL["probe"], PROTOCOL
     lanes = [_lane(pp["tread_m"], r, pp["num_steps"]) for r in pp["risers_m"]]
     per_lane = max(1, int(round(num_agents / len(lanes))))
-    c0 = copy.deepcopy(cfg_env)
-    c0["terrain"]["stairs"]["start_x"] = c0["terrain"]["stairs"]["run_up"] - pp["start_before_first_riser_m"]
+    scene = stairs_scene()
+    start_x = scene["run_up"] - pp["start_before_first_riser_m"]
     v = p["command_vx_m_s"]
-    dist = _nominal_distance(c0, lanes[0], c0["terrain"]["stairs"]["start_x"], p["goal_past_top_m"])
-    dt = c0["sim"]["dt"] * c0["sim"]["decimation"]
+    dist = _nominal_distance(scene, lanes[0], start_x, p["goal_past_top_m"])
+    dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
     steps = int(math.ceil(p["time_factor"] * dist / v / dt))
     if max_time_s is not None:
         steps = min(steps, int(math.ceil(max_time_s / dt)))
-    c = scene_env_cfg(c0, lanes, v, steps * dt + 1.0, cfg_env["randomization"]["friction"], noise, randomize, overrides)
+    c = scene_env_cfg(cfg_env, lanes, v, steps * dt + 1.0, cfg_env["randomization"]["friction"], noise, randomize,
+                      overrides, start_x=start_x)
     n = len(lanes) * per_lane
     env = make_env(c, n, seed, ckpt)
     act = make_actor(agent, policy)
@@ -749,7 +760,8 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
                      "noise": noise, "randomization": randomize, "overrides": list(overrides),
                      "max_time_s": max_time_s,
                      "probe_agents": agents, "policy_dt_s": cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"],
-                     "training_friction_range": cfg_env["randomization"]["friction"]},
+                     "training_friction_range": cfg_env["randomization"]["friction"],
+                     "stairs_scene": {k: v for k, v in stairs_scene().items() if k != "lanes"}},
         "success": {"grid": grid, "by_riser": by_riser},
         "table5": table5,
         "representation": {**aggregate_representation(rep_runs), "per_run": rep_runs},
@@ -1261,7 +1273,10 @@ def render_video(path: str, ckpt_path: str, policy=None, seed: int = 0, max_time
                  width: int = 400, height: int = 300, overrides=(), log=print) -> str:
     """Render one robot on each of VIDEO_LANES side by side, offscreen; returns the file written."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
-    import mujoco
+    try:
+        import mujoco  # imports the MUJOCO_GL backend: a missing GL library fails here
+    except (ImportError, AttributeError, OSError, RuntimeError) as e:
+        raise EvalError(_GL_HELP.format(gl=os.environ.get("MUJOCO_GL"), err=f"{type(e).__name__}: {e}")) from None
     cfg, agent, ckpt = load_agent(ckpt_path)
     policy = choose_policy(agent, policy)
     frames, renderers, datas, cams = [], [], [], []
@@ -1308,6 +1323,9 @@ def render_video(path: str, ckpt_path: str, policy=None, seed: int = 0, max_time
 def view(ckpt_path: str, policy=None, seed: int = 0, overrides=()) -> None:
     """Interactive mujoco.viewer on one robot climbing the 32 x 16 cm lane, in real time, episode
     after episode until the window is closed."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # checked here because GLFW's failure inside the viewer exits the process
+        raise EvalError("--view needs a display (DISPLAY is not set); use --video FILE.mp4 to render offscreen")
     import mujoco
     import mujoco.viewer
     cfg, agent, ckpt = load_agent(ckpt_path)
