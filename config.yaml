@@ -147,6 +147,7 @@ runner:
   iterations: 1500            # total iterations (--iterations); --resume continues up to this number
   seed: 0                     # torch + env seed (--seed)
   device: auto                # auto = cuda if available, else cpu (--device)
+  torch_threads: 0            # torch intra-op threads; 0 = torch's default (all cores). 1 on a busy machine
   run_root: runs              # run folders runs/<YYYYmmdd-HHMMSS>-<variant>/ (--run-dir sets one explicitly)
   save_interval: 50           # iterations between checkpoints (the last one is always saved)
   pc_corr_interval: 25        # iterations between student/teacher PC-correlation logs (needs evaluate.py)

@@ -39,6 +39,8 @@ def resolve_variant(alg: dict) -> tuple:
     neither a world model nor a student to distil.
     """
     method, wm, mt = alg["method"], alg["world_model"], alg["momentum_target"]
+    if wm is False:                     # YAML 1.1 reads a bare `off` (config file or --set) as false
+        wm = "off"
     if method not in METHODS:
         raise ValueError(f"algorithm.method: unknown method {method!r}, expected one of {METHODS}")
     if wm not in WORLD_MODELS:
@@ -178,11 +180,12 @@ def l_mse(z_s: torch.Tensor, z_t: torch.Tensor) -> torch.Tensor:
 
 def loss_pred(agent: Agent, s_n, a, s_next_n, valid) -> torch.Tensor:
     """Eq. 5: L_pred(θᵗ, ω) = E‖W_ω(zᵗ_t, s_t[, a_t]) − s_{t+1}‖², over transitions whose next state is real
-    (valid = 0 where the robot was reset). Gradients reach θᵗ and ω only."""
+    (valid: bool, False where the robot was reset; such rows may hold anything, even NaN, and are dropped).
+    Gradients reach θᵗ and ω only."""
     z_t = agent.teacher_encoder(s_n)
     s_hat = agent.world_model(z_t, s_n, a) if agent.wm_sees_action else agent.world_model(z_t, s_n)
-    err = (s_hat - s_next_n).square().sum(-1)
-    return (err * valid).sum() / valid.sum().clamp(min=1.0)
+    target = torch.where(valid[:, None], s_next_n, s_hat.detach())     # invalid rows: zero error, zero gradient
+    return (s_hat - target).square().sum(-1).sum() / valid.sum().clamp(min=1)
 
 
 def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
@@ -357,7 +360,7 @@ class DynaWM:
         b_actions, b_mean, b_log_prob = flat(buf.actions), flat(buf.mean), flat(buf.log_prob)
         b_returns, b_adv = flat(b_returns), flat(b_adv)
         b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)        # joint normalization of both groups (CTS)
-        b_wm_valid = 1.0 - flat(buf.dones)                           # s_{t+1} of a reset robot is not its successor
+        b_wm_valid = flat(buf.dones) == 0                            # s_{t+1} of a reset robot is not its successor
         b_is_student = self.is_student.repeat(T)                     # group mask, row t*N + i
         b_idx_t, b_idx_s = (~b_is_student).nonzero().squeeze(1), b_is_student.nonzero().squeeze(1)
         b_zs = None
@@ -514,23 +517,39 @@ def read_checkpoint(path: str) -> dict:
     return ckpt
 
 
+def load_networks(agent: Agent, ckpt: dict) -> None:
+    """Load ckpt["model"] into agent, with a one-line ValueError when they do not match."""
+    nets = agent.networks()
+    if set(nets) != set(ckpt["model"]):
+        raise ValueError(f"checkpoint networks {sorted(ckpt['model'])} do not match its config "
+                         f"(variant {agent.method} needs {sorted(nets)})")
+    for name, m in nets.items():
+        try:
+            m.load_state_dict(ckpt["model"][name])
+        except RuntimeError as e:
+            detail = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+            raise ValueError(f"checkpoint network {name!r} does not match its config: {detail[-1]}") from None
+
+
 def build_agent(ckpt: dict, device="cpu") -> Agent:
     """The Agent a checkpoint describes, with its weights and normalizer stats loaded."""
     cfg = ckpt["config"]
     num_obs = sum(k for _, k in ckpt["obs_layout"])
     num_priv = sum(k for _, k in ckpt["privileged_layout"])
     agent = Agent(cfg, num_obs, num_priv, cfg["env"]["observation"]["history_len"], ckpt["num_actions"])
-    nets = agent.networks()
-    if set(nets) != set(ckpt["model"]):
-        raise ValueError(f"checkpoint networks {sorted(ckpt['model'])} do not match its config "
-                         f"(variant {variant_name(cfg)} needs {sorted(nets)})")
-    for name, m in nets.items():
-        try:
-            m.load_state_dict(ckpt["model"][name])
-        except RuntimeError as e:
-            raise ValueError(f"checkpoint network {name!r} does not match its config: "
-                             f"{str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else e}") from None
+    load_networks(agent, ckpt)
     return agent.to(device)
+
+
+def check_layouts(ckpt: dict, env) -> None:
+    """ValueError naming the first difference between the checkpoint's observation layouts and env's."""
+    for key in ("obs_layout", "privileged_layout"):
+        mine = [[str(n), int(k)] for n, k in getattr(env, key)]
+        if mine != ckpt[key]:
+            diff = next((f"{a} vs {b}" for a, b in zip(ckpt[key], mine) if a != b), f"{len(ckpt[key])} vs {len(mine)} pieces")
+            raise ValueError(f"checkpoint {key} does not match this env ({diff})")
+    if ckpt["num_actions"] != env.num_actions:
+        raise ValueError(f"checkpoint has {ckpt['num_actions']} actions, this env {env.num_actions}")
 
 
 def load_checkpoint(path: str, device="cpu") -> tuple:
@@ -553,7 +572,7 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
 
 
 def bench_update(cfg: dict, num_envs: int, num_obs: int, num_privileged: int, history_len: int,
-                 num_actions: int, repeats: int = 2) -> dict:
+                 num_actions: int, repeats: int = 1) -> dict:
     """Time DynaWM.update on a synthetic rollout of the configured size (no env), count its matmul FLOPs
     with torch's FlopCounterMode, and time the per-step inference that collection adds to the simulation."""
     from torch.utils.flop_counter import FlopCounterMode

@@ -1,0 +1,320 @@
+"""Unit tests of networks.py and dynawm.py against numbers worked out by hand (no MuJoCo needed)."""
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import dynawm as D  # noqa: E402
+from env import load_config  # noqa: E402
+from networks import RunningNorm, WorldModel, DenseLNSwishBlock, PlainResBlock  # noqa: E402
+
+torch.set_num_threads(1)
+NUM_OBS, NUM_PRIV, H, A = 6, 10, 3, 4
+SMALL = ["policy.teacher_encoder=[16]", "policy.student_encoder=[16]", "policy.actor=[16]", "policy.critic=[16]",
+         "policy.world_model.width=16", "policy.predictor=[8]", "policy.latent_dim=8", "algorithm.num_steps=4",
+         "algorithm.num_epochs=2", "algorithm.num_minibatches=2", "algorithm.student_epochs=2",
+         "algorithm.student_minibatches=2"]
+
+
+def config(*overrides):
+    return load_config(None, [*SMALL, *overrides])
+
+
+def make(num_envs=8, *overrides):
+    torch.manual_seed(0)
+    cfg = config(*overrides)
+    agent = D.Agent(cfg, NUM_OBS, NUM_PRIV, H, A)
+    return cfg, agent, D.DynaWM(agent, cfg, num_envs, "cpu")
+
+
+class FakeEnv:
+    """Deterministic stand-in with the contract's env API: robot 1 times out at step 1, robot 2 falls at step 2."""
+
+    def __init__(self, num_envs=8):
+        self.num_envs, self.num_obs, self.num_privileged, self.history_len, self.num_actions = num_envs, NUM_OBS, \
+            NUM_PRIV, H, A
+        self.rng, self.t = np.random.default_rng(0), 0
+        self.terrain_label = np.linspace(0, 0.2, num_envs).astype(np.float32)
+        self.final = None
+
+    def _obs(self):
+        priv = self.rng.normal(size=(self.num_envs, NUM_PRIV)).astype(np.float32)
+        return {"obs": priv[:, :NUM_OBS].copy(), "privileged": priv,
+                "obs_history": self.rng.normal(size=(self.num_envs, H, NUM_OBS)).astype(np.float32)}
+
+    def reset(self):
+        return self._obs()
+
+    def step(self, actions):
+        assert actions.shape == (self.num_envs, A) and actions.dtype == np.float32
+        done = np.zeros(self.num_envs, bool)
+        timeout = np.zeros(self.num_envs, bool)
+        if self.t == 1:
+            done[1] = timeout[1] = True
+        if self.t == 2:
+            done[2] = True
+        self.t += 1
+        self.final = self.rng.normal(size=(self.num_envs, NUM_PRIV)).astype(np.float32)
+        obs = self._obs()
+        return obs, np.ones(self.num_envs, np.float32), done, {"time_outs": timeout, "final_privileged": self.final}
+
+
+# ------------------------------------------------------------------ GAE, PPO, EMA, losses by hand
+def test_gae_by_hand_with_timeout_and_termination():
+    # γ = λ = 0.5. Robot 0: no end. Robot 1: time-out at t=1 with V(s_final) = 4. Robot 2: termination at t=1.
+    rewards = torch.tensor([[1., 1, 1], [2, 1, 1], [3, 1, 1]])
+    values = torch.tensor([[0.5, 1, 1], [1.0, 1, 1], [1.5, 1, 1]])
+    dones = torch.tensor([[0., 0, 0], [0, 1, 1], [0, 0, 0]])
+    timeout_values = torch.tensor([[0., 0, 0], [0, 4, 0], [0, 0, 0]])
+    last = torch.tensor([2., 2, 2])
+    adv, ret = D.compute_gae(rewards, values, dones, timeout_values, last, 0.5, 0.5)
+    # robot 0: δ2 = 3 + .5*2 - 1.5 = 2.5; δ1 = 2 + .5*1.5 - 1 = 1.75, A1 = 1.75 + .25*2.5 = 2.375;
+    #          δ0 = 1 + .5*1 - .5 = 1, A0 = 1 + .25*2.375 = 1.59375
+    # robot 1: A2 = 1 + .5*2 - 1 = 1; t=1 time-out: r = 1 + .5*4 = 3, A1 = 3 - 1 = 2; A0 = .5 + .25*2 = 1
+    # robot 2: A2 = 1; t=1 termination: A1 = 1 - 1 = 0; A0 = .5 + .25*0 = .5
+    expected = torch.tensor([[1.59375, 1.0, 0.5], [2.375, 2.0, 0.0], [2.5, 1.0, 1.0]])
+    assert torch.allclose(adv, expected, atol=1e-6)
+    assert torch.allclose(ret, expected + values, atol=1e-6)
+
+
+def test_ppo_clip_loss_by_hand():
+    ratio = torch.tensor([1.5, 0.5, 1.1, 0.7])
+    adv = torch.tensor([1., 1., -1., -1.])
+    # min(r A, clip(r, .8, 1.2) A) = [1.2, 0.5, -1.1, -0.8], mean -0.05 -> loss +0.05
+    loss = D.ppo_clip_loss(ratio.log(), torch.zeros(4), adv, 0.2)
+    assert loss.item() == pytest.approx(0.05, abs=1e-6)
+
+
+def test_gaussian_log_prob_matches_torch():
+    mean, log_std, a = torch.randn(5, A), torch.randn(A), torch.randn(5, A)
+    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(a).sum(-1)
+    assert torch.allclose(D.gaussian_log_prob(a, mean, log_std), ref, atol=1e-5)
+
+
+def test_ema_step_is_exact():
+    online, target = torch.nn.Linear(1, 2, bias=False), torch.nn.Linear(1, 2, bias=False)
+    with torch.no_grad():
+        target.weight.copy_(torch.tensor([[4.], [8.]]))
+        online.weight.copy_(torch.tensor([[0.], [4.]]))
+    D.ema_update(target, online, tau=0.75)      # 0.75*[4, 8] + 0.25*[0, 4] = [3, 7]
+    assert torch.equal(target.weight, torch.tensor([[3.], [7.]]))
+    assert torch.equal(online.weight, torch.tensor([[0.], [4.]]))
+    old, new = torch.randn(2, 1), torch.randn(2, 1)
+    with torch.no_grad():
+        target.weight.copy_(old)
+        online.weight.copy_(new)
+    D.ema_update(target, online, tau=0.9)
+    assert torch.equal(target.weight, 0.9 * old + (1 - 0.9) * new)
+
+
+def test_l_moment_and_l_mse_by_hand():
+    p = torch.tensor([[3., 4.], [1., 0.]])
+    z_hat = torch.tensor([[0., 2.], [5., 0.]])
+    # sample 0: [.6, .8] - [0, 1] = [.6, -.2] -> .4 (= 2 - 2 cos, cos = .8); sample 1: 0
+    assert D.l_moment(p, z_hat).item() == pytest.approx(0.2, abs=1e-6)
+    assert D.l_mse(torch.tensor([[1., 2.], [0., 0.]]), torch.zeros(2, 2)).item() == pytest.approx(2.5)
+
+
+def test_running_norm_merges_batches():
+    n = RunningNorm(1, clip=100.0)
+    n.update(torch.tensor([[1.], [3.]]))
+    n.update(torch.tensor([[5.]]))
+    assert n.mean.item() == pytest.approx(3.0)
+    assert n.var.item() == pytest.approx(8 / 3)
+    assert n(torch.tensor([[3. + math.sqrt(8 / 3)]])).item() == pytest.approx(1.0, abs=1e-4)
+
+
+def test_world_model_architectures():
+    wm = WorldModel("res", 7, 5, 16, 2)
+    blocks = [m for m in wm.net if isinstance(m, DenseLNSwishBlock)]
+    assert len(blocks) == 2
+    kinds = [type(m).__name__ for m in blocks[0].f]
+    assert kinds == ["Linear", "LayerNorm", "SiLU"] * 4          # eq. 6: four Dense-LayerNorm-Swish units
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in WorldModel("resnet", 7, 5, 16, 2).modules())
+    assert any(isinstance(m, PlainResBlock) for m in WorldModel("resnet", 7, 5, 16, 2).modules())
+    assert sum(isinstance(m, torch.nn.Linear) for m in WorldModel("mlp", 7, 5, 16, 2).modules()) == 4
+    assert WorldModel("res", 7, 5, 16, 2)(torch.randn(3, 3), torch.randn(3, 4)).shape == (3, 5)
+    with pytest.raises(ValueError, match="world_model"):
+        WorldModel("transformer", 7, 5, 16, 2)
+
+
+# ------------------------------------------------------------------ gradient routing
+def _grads(module):
+    return [p.grad for p in module.parameters()]
+
+
+def test_l_pred_reaches_teacher_encoder_and_world_model_only():
+    cfg, ag, tr = make()
+    L = D.loss_pred(ag, torch.randn(9, NUM_PRIV), torch.randn(9, A), torch.randn(9, NUM_PRIV),
+                    torch.ones(9, dtype=torch.bool))
+    L.backward()
+    for m in (ag.teacher_encoder, ag.world_model):
+        assert all(g is not None and g.abs().sum() > 0 for g in _grads(m))
+    for m in (ag.actor, ag.critic, ag.student_encoder, ag.predictor):
+        assert all(g is None for g in _grads(m))
+    # the 'wm' optimizer holds exactly θᵗ and ω: a step leaves the actor-critic fixed
+    ids = {id(p) for p in tr.params["wm"]}
+    assert ids == {id(p) for m in (ag.teacher_encoder, ag.world_model) for p in m.parameters()}
+
+
+def test_l_pred_is_eq5_over_valid_transitions_only():
+    cfg, ag, tr = make()
+    s, a, nxt = torch.randn(3, NUM_PRIV), torch.randn(3, A), torch.randn(3, NUM_PRIV)
+    nxt[1] = float("nan")                       # a reset robot's "next state" may be anything
+    valid = torch.tensor([True, False, True])
+    with torch.no_grad():
+        pred = ag.world_model(ag.teacher_encoder(s), s, a)
+        expected = ((pred[0] - nxt[0]).square().sum() + (pred[2] - nxt[2]).square().sum()) / 2
+        assert D.loss_pred(ag, s, a, nxt, valid).item() == pytest.approx(expected.item(), rel=1e-6)
+    # in the update, the rows of robots that were reset are the invalid ones (FakeEnv: robot 1 at t=1)
+    buf = _rollout(tr, FakeEnv())
+    buf.next_priv[1, 1] = float("nan")
+    buf.next_priv[2, 2] = float("nan")
+    assert math.isfinite(tr.update(buf)["loss_pred"])
+
+
+def test_student_losses_reach_student_and_predictor_never_teacher():
+    cfg, ag, tr = make()
+    h, s = torch.randn(9, H, NUM_OBS), torch.randn(9, NUM_PRIV)
+    with torch.no_grad():
+        z_t = ag.teacher_encoder(s)
+    parts = D.loss_student(ag, h, z_t, lam=0.5)
+    parts["loss_student"].backward()
+    assert parts["loss_student"].item() == pytest.approx(parts["loss_moment"].item() + 0.5 * parts["loss_mse"].item(),
+                                                         rel=1e-6)
+    for m in (ag.student_encoder, ag.predictor):
+        assert all(g is not None and g.abs().sum() > 0 for g in _grads(m))
+    for m in (ag.teacher_encoder, ag.target_encoder, ag.actor, ag.critic, ag.world_model):
+        assert all(g is None for g in _grads(m))
+
+
+def _snapshot(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _same(module, snap):
+    return all(torch.equal(p, q) for p, q in zip(module.parameters(), snap))
+
+
+def _rollout(tr, env):
+    buf, _ = tr.collect(env, env.reset())
+    return buf
+
+
+def test_update_routes_each_loss_to_its_own_networks():
+    # Only β > 0: the student phase must not move θᵗ, the actor or the critic.
+    cfg, ag, tr = make(8, "algorithm.lr_ppo=0.0", "algorithm.lr_wm=0.0", "algorithm.desired_kl=null")
+    buf = _rollout(tr, FakeEnv())
+    snaps = {n: _snapshot(getattr(ag, n)) for n in ("teacher_encoder", "actor", "critic", "world_model",
+                                                     "student_encoder", "predictor", "target_encoder")}
+    tr.update(buf)
+    for n in ("teacher_encoder", "actor", "critic", "world_model"):
+        assert _same(getattr(ag, n), snaps[n]), n
+    for n in ("student_encoder", "predictor", "target_encoder"):
+        assert not _same(getattr(ag, n), snaps[n]), n
+    # Only α_ppo, α_wm > 0: L^{ppo,s} acts on the detached zˢ, so θˢ and ξ stay put.
+    cfg, ag, tr = make(8, "algorithm.lr_student=0.0")
+    buf = _rollout(tr, FakeEnv())
+    snaps = {n: _snapshot(getattr(ag, n)) for n in ("student_encoder", "predictor", "teacher_encoder", "actor")}
+    tr.update(buf)
+    assert _same(ag.student_encoder, snaps["student_encoder"]) and _same(ag.predictor, snaps["predictor"])
+    assert not _same(ag.teacher_encoder, snaps["teacher_encoder"]) and not _same(ag.actor, snaps["actor"])
+
+
+# ------------------------------------------------------------------ rollout storage
+def test_collect_groups_history_and_timeout_bootstrap():
+    cfg, ag, tr = make(8)
+    with torch.no_grad():                       # make the target differ from the online student encoder
+        for p in ag.target_encoder.parameters():
+            p.add_(1.0)
+    env = FakeEnv(8)
+    assert tr.is_student.tolist() == [i % 4 == 0 for i in range(8)]
+    finals = []
+    buf, _ = tr.collect(env, env.reset(), on_step=lambda *a: finals.append(env.final.copy()))
+    # time-out of robot 1 at t=1: V_φ(final state), with the normalizer as it was then (stats only grow
+    # within collect, so recompute from the stored next_priv, which used the same normalizer)
+    with torch.no_grad():
+        v_final = ag.critic(buf.next_priv[1, 1:2])
+    assert buf.timeout_values[1, 1].item() == pytest.approx(v_final.item(), rel=1e-5)
+    assert buf.timeout_values.count_nonzero() == 1
+    assert buf.dones[1, 1] == 1 and buf.dones[2, 2] == 1
+    # students act through the online student encoder, teachers through the teacher encoder
+    with torch.no_grad():
+        m_s = ag.actor(ag.student_encoder(buf.hist[0, 0:1]), buf.obs[0, 0:1])
+        m_t = ag.actor(ag.teacher_encoder(buf.priv[0, 1:2]), buf.obs[0, 1:2])
+    assert torch.allclose(buf.mean[0, 0:1], m_s, atol=1e-6) and torch.allclose(buf.mean[0, 1:2], m_t, atol=1e-6)
+    assert buf.hist.shape == (4, 8, H, NUM_OBS)
+    np.testing.assert_allclose(buf.terrain_label[0], env.terrain_label)
+
+
+def test_methods_build_the_right_networks():
+    nets = {m: set(make(8, f"algorithm.method={m}", "algorithm.world_model=off",
+                        "algorithm.momentum_target=false")[1].networks()) for m in ("cts", "rma", "robust")}
+    assert "student_encoder" in nets["cts"] and "world_model" not in nets["cts"] and "predictor" not in nets["cts"]
+    assert "student_encoder" not in nets["rma"] and "teacher_encoder" in nets["rma"]
+    assert "teacher_encoder" not in nets["robust"] and "priv_norm" not in nets["robust"]
+    full = set(make(8)[1].networks())
+    assert {"target_encoder", "predictor", "world_model", "teacher_encoder", "student_encoder"} <= full
+    _, ag, tr = make(8, "algorithm.method=rma", "algorithm.world_model=off", "algorithm.momentum_target=false")
+    assert not tr.is_student.any() and "student" not in tr.optimizers
+    with pytest.raises(ValueError, match="requires algorithm.world_model=off"):
+        D.resolve_variant(config("algorithm.method=cts")["algorithm"])
+    with pytest.raises(ValueError, match="algorithm.method"):
+        D.resolve_variant(config("algorithm.method=sac")["algorithm"])
+
+
+def test_non_finite_loss_names_the_loss():
+    cfg, ag, tr = make(8)
+    buf = _rollout(tr, FakeEnv())
+    buf.next_priv[0, 3, 0] = float("nan")
+    with pytest.raises(D.NonFiniteLoss, match="loss_pred is nan"):
+        tr.update(buf)
+    cfg, ag, tr = make(8, "algorithm.world_model=off")
+    buf = _rollout(tr, FakeEnv())
+    buf.rewards[0, 3] = float("inf")
+    with pytest.raises(D.NonFiniteLoss, match="loss_ppo"):
+        tr.update(buf)
+
+
+# ------------------------------------------------------------------ checkpoints
+def test_checkpoint_round_trip_and_bad_files(tmp_path):
+    cfg, ag, tr = make(8)
+    env = FakeEnv()
+    tr.update(_rollout(tr, env))
+    layout = [["obs", NUM_OBS]]
+    priv_layout = [["proprio", NUM_OBS], ["rest", NUM_PRIV - NUM_OBS]]
+    cfg["env"]["observation"]["history_len"] = H
+    ck = D.make_checkpoint(cfg, ag, 3, layout, priv_layout, A, trainer=tr, rng={"torch": torch.get_rng_state()},
+                           env_state={"a": np.arange(3), "s": np.float64(2.5), "nested": {"b": np.ones(2, bool)}})
+    path = str(tmp_path / "c.pt")
+    D.save_checkpoint(path, ck)
+    assert not os.path.exists(path + ".tmp")
+    raw = torch.load(path, weights_only=True)
+    assert set(raw["optimizer"]) == {"ppo", "value", "wm", "student"} and raw["iteration"] == 3
+    assert D.from_saveable(raw["env_state"])["nested"]["b"].dtype == bool
+    cfg2, ag2, _ = D.load_checkpoint(path)
+    obs, hist, priv = torch.randn(5, NUM_OBS), torch.randn(5, H, NUM_OBS), torch.randn(5, NUM_PRIV)
+    with torch.no_grad():
+        assert torch.equal(ag2.act_student(hist, obs), ag.eval().act_student(hist, obs))
+        assert torch.equal(ag2.act_teacher(priv, obs), ag.act_teacher(priv, obs))
+        assert torch.equal(ag2.target_encoder(hist), ag.target_encoder(hist))
+    slim = str(tmp_path / "slim.pt")
+    D.save_checkpoint(slim, D.slim_checkpoint(raw))
+    assert not {"optimizer", "rng", "env_state"} & set(torch.load(slim, weights_only=True))
+    D.load_checkpoint(slim)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        D.load_checkpoint(str(tmp_path / "missing.pt"))
+    (tmp_path / "text.pt").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="not a DynaWM checkpoint"):
+        D.load_checkpoint(str(tmp_path / "text.pt"))
+    torch.save({"x": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a DynaWM checkpoint"):
+        D.load_checkpoint(str(tmp_path / "other.pt"))
+    bad = dict(raw, obs_layout=[["obs", NUM_OBS + 1]])
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="does not match its config"):
+        D.load_checkpoint(str(tmp_path / "bad.pt"))

@@ -1,0 +1,359 @@
+"""Train DynaWM or one of its baselines (paper §IV-B) on the MuJoCo wheel-legged env.
+
+    python train.py                                  # the paper's method: --method dynawm --wm res --mt on
+    python train.py --method cts                     # CTS baseline (world model off, direct MSE)
+    python train.py --wm mlp --mt off --set runner.num_envs=256 --iterations 100
+    python train.py --profile paper                  # the paper's 4000 envs (3000/1000) and CTS network sizes
+    python train.py --resume runs/X/checkpoints/last.pt --run-dir runs/X   # continue in place
+
+Every hyperparameter lives in config.yaml; `--set key=value` overrides any of them (unknown keys are errors).
+A run folder runs/<YYYYmmdd-HHMMSS>-<variant>/ holds config.yaml (resolved), metrics.csv, curves.png and
+checkpoints/ (last.pt, periodic ckpt_<it>.pt, and a slim policy.pt at the end).
+"""
+import argparse
+import csv
+import datetime
+import importlib.util
+import os
+import shutil
+import signal
+import sys
+import time
+from collections import deque
+
+import numpy as np
+import torch
+import yaml
+
+import dynawm
+from env import ConfigError, WheelLeggedEnv, apply_overrides, load_config
+
+# --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
+METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
+                  "robust": {"wm": "off", "mt": "off"}}
+BASE_COLUMNS = ["iteration", "total_steps", "wall_s", "collect_s", "update_s", "steps_per_s", "episodes",
+                "ep_return", "ep_length_s", "terrain_level", "num_unstable"]
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description="Train DynaWM (Algorithm 1) or a §IV-B baseline.",
+                                epilog="Example: python train.py --wm res --mt on --iterations 200")
+    p.add_argument("--config", default="config.yaml", help="YAML config (default: config.yaml)")
+    p.add_argument("--profile", help="named override list from runner.profiles in config.yaml, e.g. paper")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set algorithm.tau=0.95 (repeatable)")
+    p.add_argument("--method", choices=dynawm.METHODS, help="dynawm (default) | cts | rma | robust")
+    p.add_argument("--wm", choices=("res", "resnet", "mlp", "off"), help="world model (dynawm only)")
+    p.add_argument("--mt", choices=("on", "off"), help="momentum target encoder (dynawm only)")
+    p.add_argument("--iterations", type=int, help="total iterations (runner.iterations)")
+    p.add_argument("--num-envs", type=int, help="robots (runner.num_envs)")
+    p.add_argument("--seed", type=int, help="runner.seed")
+    p.add_argument("--device", help="cpu | cuda | auto (runner.device)")
+    p.add_argument("--run-dir", help="run folder (default: runs/<YYYYmmdd-HHMMSS>-<variant>)")
+    p.add_argument("--resume", metavar="CKPT", help="continue from a full checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still go to metrics.csv)")
+    return p.parse_args(argv)
+
+
+def cli_overrides(args) -> list:
+    """--method/--wm/--mt and the runner flags as "key=value" strings; a flag contradicting --method fails."""
+    out = []
+    if args.method:
+        for flag, value in METHOD_IMPLIES[args.method].items():
+            given = getattr(args, flag)
+            if given is not None and given != value:
+                raise ConfigError(f"--method {args.method} needs --{flag} {value}, got --{flag} {given}")
+            setattr(args, flag, value)
+        out.append(f"algorithm.method={args.method}")
+    if args.wm:
+        out.append(f"algorithm.world_model={args.wm}")
+    if args.mt:
+        out.append(f"algorithm.momentum_target={'true' if args.mt == 'on' else 'false'}")
+    for flag, key in (("iterations", "runner.iterations"), ("num_envs", "runner.num_envs"),
+                      ("seed", "runner.seed"), ("device", "runner.device")):
+        if getattr(args, flag) is not None:
+            out.append(f"{key}={getattr(args, flag)}")
+    return out
+
+
+def resolve_config(args, ckpt=None) -> dict:
+    """config.yaml (or the checkpoint's config on --resume) <- profile <- --set <- flags."""
+    profile = []
+    if ckpt is not None:
+        cfg = ckpt["config"]
+    else:
+        cfg = load_config(args.config)
+    if args.profile:
+        profiles = cfg["runner"]["profiles"]
+        if args.profile not in profiles:
+            raise ConfigError(f"unknown profile '{args.profile}' (runner.profiles has {sorted(profiles)})")
+        profile = profiles[args.profile]
+    cfg = apply_overrides(cfg, [*profile, *args.set, *cli_overrides(args)])
+    dynawm.resolve_variant(cfg["algorithm"])            # fails early, naming the inconsistent key
+    return cfg
+
+
+class EpisodeStats:
+    """Per-robot episode return/length bookkeeping and per-iteration means of the env's episode info."""
+
+    def __init__(self, num_envs: int):
+        self.ret = np.zeros(num_envs)
+        self.recent = deque(maxlen=100)                  # returns of the last 100 episodes (progress bar)
+        self.reset_iteration()
+
+    def reset_iteration(self):
+        self.ep_returns, self.ep_info, self.unstable, self.terrain_level = [], [], 0, float("nan")
+
+    def on_step(self, obs, reward, done, info):
+        self.ret += reward
+        if done.any():
+            finished = self.ret[done]
+            self.ep_returns.extend(finished.tolist())
+            self.recent.extend(finished.tolist())
+            self.ret[done] = 0.0
+        if info["episode"]:
+            self.ep_info.append(info["episode"])
+        self.unstable += int(info["num_unstable"])
+        self.terrain_level = float(info["terrain_level"])
+
+    def row(self) -> dict:
+        """Means over the episodes that ended in this iteration (blank when none ended)."""
+        out = {"episodes": len(self.ep_returns), "num_unstable": self.unstable, "terrain_level": self.terrain_level,
+               "ep_return": np.mean(self.ep_returns) if self.ep_returns else ""}
+        keys = {k for d in self.ep_info for k in d if k != "terrain_level"}
+        for k in keys:
+            out["ep_length_s" if k == "length_s" else k] = float(np.mean([d[k] for d in self.ep_info if k in d]))
+        return out
+
+
+def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
+    """Student/teacher PC-correlation with terrain height on this rollout, via evaluate.pc_correlation.
+
+    Skipped (empty dict) while evaluate.py or its pc_correlation is absent.
+    """
+    if importlib.util.find_spec("evaluate") is None:
+        return {}
+    import evaluate
+    metric = getattr(evaluate, "pc_correlation", None)
+    if metric is None:
+        return {}
+    labels = buf.terrain_label.reshape(-1)
+    rows = torch.arange(0, labels.size, max(1, labels.size // max_samples))[:max_samples]  # strided: no RNG use
+    out = {}
+    with torch.no_grad():
+        if agent.teacher_encoder is not None:
+            z = agent.teacher_encoder(buf.priv.flatten(0, 1)[rows])
+            out["pc_corr_teacher"] = float(metric(z.cpu().numpy(), labels[rows.numpy()]))
+        if agent.student_encoder is not None:
+            z = agent.student_encoder(buf.hist.flatten(0, 1)[rows])
+            out["pc_corr_student"] = float(metric(z.cpu().numpy(), labels[rows.numpy()]))
+    return out
+
+
+def plot_curves(metrics_path: str, out_path: str) -> None:
+    """curves.png as the paper's training-curves figure: prediction loss, episode reward, terrain level,
+    PC-correlation (teacher/student)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    with open(metrics_path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+
+    def series(key):
+        pts = [(int(r["iteration"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
+        return ([p[0] for p in pts], [p[1] for p in pts]) if pts else ([], [])
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    panels = [("(a) prediction loss L_pred", ["loss_pred"]), ("(b) episode reward", ["ep_return"]),
+              ("(c) terrain level", ["terrain_level"]), ("(d) PC-correlation (height)",
+                                                          ["pc_corr_teacher", "pc_corr_student"])]
+    for ax, (title, keys) in zip(axes, panels):
+        for key in keys:
+            x, y = series(key)
+            if x:
+                ax.plot(x, y, label=key)
+        ax.set_title(title)
+        ax.set_xlabel("iteration")
+        if len(keys) > 1:
+            ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=90)
+    plt.close(fig)
+
+
+class MetricsLog:
+    """metrics.csv, one row per iteration. A new column (e.g. the first loss row) rewrites the file with the
+    wider header; a resumed run keeps the rows up to the resumed iteration and drops later ones."""
+
+    def __init__(self, path: str, fields: list, start_iteration: int):
+        self.path, self.fields = path, list(fields)
+        rows = []
+        if start_iteration > 0 and os.path.isfile(path):
+            with open(path) as f:
+                reader = csv.DictReader(f)
+                self.fields += [k for k in reader.fieldnames if k not in self.fields]
+                rows = [r for r in reader if int(r["iteration"]) <= start_iteration]
+        self._rewrite(rows)
+
+    def _rewrite(self, rows: list) -> None:
+        with open(self.path, "w", newline="") as f:
+            w = csv.DictWriter(f, self.fields, restval="")
+            w.writeheader()
+            w.writerows(rows)
+
+    def write(self, row: dict) -> None:
+        new = [k for k in row if k not in self.fields]
+        if new:
+            with open(self.path) as f:
+                rows = list(csv.DictReader(f))
+            self.fields += sorted(new)
+            self._rewrite(rows)
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, self.fields, restval="").writerow(row)
+
+
+def rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": dynawm.to_saveable(np.random.get_state(legacy=False))}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(dynawm.from_saveable(state["numpy"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class Run:
+    """Everything one training run holds: config, env, agent, trainer, run folder, logs."""
+
+    def __init__(self, args):
+        ckpt = dynawm.read_checkpoint(args.resume) if args.resume else None
+        if ckpt is not None and "optimizer" not in ckpt:
+            raise ValueError(f"{args.resume} is a slim checkpoint (no optimizer/env state); resume needs a full one")
+        self.cfg = cfg = resolve_config(args, ckpt)
+        run = cfg["runner"]
+        device = run["device"] if run["device"] != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"runner.device={device} but CUDA is not available")
+        if run["torch_threads"]:
+            torch.set_num_threads(run["torch_threads"])
+        torch.manual_seed(run["seed"])
+        np.random.seed(run["seed"])
+        self.env = env = WheelLeggedEnv(cfg["env"], run["num_envs"], seed=run["seed"])
+        self.agent = dynawm.Agent(cfg, env.num_obs, env.num_privileged, env.history_len, env.num_actions).to(device)
+        self.trainer = dynawm.DynaWM(self.agent, cfg, env.num_envs, device)
+        self.variant, self.device = dynawm.variant_name(cfg), device
+        self.stats = EpisodeStats(env.num_envs)
+        self.start = 0
+        if ckpt is not None:
+            dynawm.check_layouts(ckpt, env)
+            dynawm.load_networks(self.agent, ckpt)
+            for k, opt in self.trainer.optimizers.items():
+                opt.load_state_dict(ckpt["optimizer"][k])
+            env_state = dynawm.from_saveable(ckpt["env_state"])
+            env.load_state_dict(env_state["env"])
+            self.stats.ret[:] = env_state["episode_return"]
+            set_rng_state(ckpt["rng"])
+            self.start = ckpt["iteration"]
+            self.obs = env.get_observations()
+        else:
+            self.obs = env.reset()
+        self.dir = args.run_dir or os.path.join(run["run_root"], f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{self.variant}")
+        self.ckpt_dir = os.path.join(self.dir, "checkpoints")
+        os.makedirs(self.ckpt_dir, exist_ok=True)
+        with open(os.path.join(self.dir, "config.yaml"), "w") as f:
+            yaml.safe_dump(cfg, f, sort_keys=False)
+        self.metrics_path = os.path.join(self.dir, "metrics.csv")
+        fields = [*BASE_COLUMNS, *(f"rew_{t}" for t in env.reward_terms), "pc_corr_teacher", "pc_corr_student"]
+        self.log = MetricsLog(self.metrics_path, fields, self.start)
+
+    def save(self, iteration: int, periodic: bool) -> dict:
+        """Full checkpoint to checkpoints/last.pt (and ckpt_<it>.pt when periodic), atomically."""
+        ck = dynawm.make_checkpoint(self.cfg, self.agent, iteration, self.env.obs_layout, self.env.privileged_layout,
+                                    self.env.num_actions, trainer=self.trainer, rng=rng_state(),
+                                    env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
+        last = os.path.join(self.ckpt_dir, "last.pt")
+        dynawm.save_checkpoint(last, ck)
+        if periodic:
+            shutil.copyfile(last, os.path.join(self.ckpt_dir, f"ckpt_{iteration:06d}.pt"))
+        return ck
+
+    def train(self, progress: bool) -> int:
+        """Iterations start+1 .. runner.iterations; returns the process exit code."""
+        cfg, run, env, stats = self.cfg, self.cfg["runner"], self.env, self.stats
+        last = os.path.join(self.ckpt_dir, "last.pt")
+        stop = {"requested": False}
+
+        def on_sigint(signum, frame):
+            if stop["requested"]:                       # second Ctrl-C: leave now, the last checkpoint stays
+                raise KeyboardInterrupt
+            stop["requested"] = True
+            print("\nCtrl-C: finishing this iteration, then saving (Ctrl-C again: quit without saving)",
+                  file=sys.stderr)
+
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+        total, bar, buf, t_start = run["iterations"], None, None, time.time()
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=total, initial=self.start, desc=self.variant, unit="it", dynamic_ncols=True)
+        print(f"run folder: {self.dir}  ({self.variant}, {env.num_envs} robots, {self.device})", file=sys.stderr)
+        try:
+            for it in range(self.start + 1, total + 1):
+                stats.reset_iteration()
+                t0 = time.perf_counter()
+                buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step)
+                t1 = time.perf_counter()
+                try:
+                    losses = self.trainer.update(buf)
+                except dynawm.NonFiniteLoss as e:
+                    print(f"error: {e} at iteration {it}; stopping. The last good checkpoint stays: {last}",
+                          file=sys.stderr)
+                    return 1
+                t2 = time.perf_counter()
+                steps = env.num_envs * cfg["algorithm"]["num_steps"]
+                row = {"iteration": it, "total_steps": it * steps, "wall_s": round(time.time() - t_start, 2),
+                       "collect_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
+                       "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(), **losses}
+                if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
+                    row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
+                self.log.write(row)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(reward=f"{np.mean(stats.recent):.2f}" if stats.recent else "-",
+                                    terrain=f"{stats.terrain_level:.2f}", sps=f"{row['steps_per_s']:.0f}")
+                if it % run["save_interval"] == 0 or it == total or stop["requested"]:
+                    ck = self.save(it, periodic=it % run["save_interval"] == 0)
+                    plot_curves(self.metrics_path, os.path.join(self.dir, "curves.png"))
+                    if it == total:
+                        dynawm.save_checkpoint(os.path.join(self.ckpt_dir, "policy.pt"), dynawm.slim_checkpoint(ck))
+                if stop["requested"]:
+                    print(f"interrupted: saved iteration {it} to {last}", file=sys.stderr)
+                    return 0
+            return 0
+        except KeyboardInterrupt:
+            print(f"\nquit without saving; the last checkpoint stays in {self.ckpt_dir}", file=sys.stderr)
+            return 130
+        finally:
+            signal.signal(signal.SIGINT, old_handler)
+            if bar is not None:
+                bar.close()
+
+
+def main(argv=None) -> int:
+    """CLI entry point. Bad input (config key, checkpoint, flag combination) ends with one line, no traceback."""
+    args = parse_args(argv)
+    try:
+        run = Run(args)
+    except (ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return run.train(progress=not args.no_progress)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
