@@ -848,7 +848,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     for r in results_list:
         pr = r["protocol"]
         out.append(f"- **{r['method_label']}** (`{r['variant']}`, iteration {r['iteration']}, policy {r['policy']}): "
-                   f"`{r['checkpoint']}`; {pr['runs']} runs x {pr['agents_per_lane']} agents"
+                   f"`{r['checkpoint']}`; {pr['runs']} run{'s' if pr['runs'] != 1 else ''} x {pr['agents_per_lane']} agents"
                    + ("; **quick mode: episodes capped at %.0f s, not the paper protocol**" % pr["max_time_s"]
                       if pr.get("max_time_s") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "

@@ -204,3 +204,31 @@ def test_policy_choice_per_method():
         ev.choose_policy(agent("rma"), "student")
     with pytest.raises(ev.EvalError, match="no teacher encoder"):
         ev.choose_policy(agent("robust"), "teacher")
+
+
+def test_run_stairs_outcomes_on_the_real_env(trained_ckpt, monkeypatch):
+    # Scripted policies through the real env. Zero actions leave the wheels unpowered: the biped
+    # tips over in ~0.7 s (a fall), but a 0.3 s time limit comes first (a stall); legs driven to
+    # their limits fold the robot onto the ground (a fall).
+    cfg, agent, ckpt = dynawm.load_checkpoint(trained_ckpt)
+    lanes = [ev._lane(0.32, 0.16, 10)]
+    for action, cap, expected in ((0.0, 0.3, ev.OUTCOME_STALLED), (0.0, 3.0, ev.OUTCOME_FELL),
+                                  (10.0, 3.0, ev.OUTCOME_FELL)):
+        monkeypatch.setattr(ev, "make_actor", lambda agent, policy, a=action: (
+            lambda obs: np.full((obs["obs"].shape[0], 8), a, np.float32)))
+        out = ev.run_stairs(agent, "student", ckpt, cfg["env"], lanes, 2, 0.5, 0, max_time_s=cap)
+        assert list(out["outcome"]) == [expected] * 2, (action, cap, out["outcome"])
+        if expected == ev.OUTCOME_STALLED:
+            assert np.allclose(out["time_s"], cap)  # decided exactly at the capped time limit
+        else:
+            assert (out["time_s"] < cap).all()
+        assert np.isnan(out["motion"]["e_smooth"]).all()  # never reached the climb window
+
+    # Spawned inside the climb window (0.1 m before the first riser), the same robot's steps count.
+    scene = ev.stairs_scene()
+    monkeypatch.setattr(ev, "stairs_scene", lambda: {**scene, "start_x": scene["run_up"] - 0.1})
+    monkeypatch.setattr(ev, "make_actor", lambda agent, policy: (
+        lambda obs: np.zeros((obs["obs"].shape[0], 8), np.float32)))
+    out = ev.run_stairs(agent, "student", ckpt, cfg["env"], lanes, 2, 0.5, 0, max_time_s=0.3)
+    for key in ("e_smooth", "e_acc", "e_engy"):
+        assert np.isfinite(out["motion"][key]).all() and (out["motion"][key] > 0).all(), key
