@@ -13,6 +13,7 @@ import math
 import os
 import pickle
 import time
+import zipfile
 from collections import defaultdict
 
 import numpy as np
@@ -505,6 +506,8 @@ def read_checkpoint(path: str) -> dict:
     """torch.load(weights_only=True) with one-line errors for a missing file or a file that is no checkpoint."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    if not zipfile.is_zipfile(path):                 # torch.save writes a zip archive
+        raise ValueError(f"{path} is not a DynaWM checkpoint (not a torch.save zip archive)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, ValueError, OSError) as e:

@@ -66,7 +66,7 @@ def cli_overrides(args) -> list:
             setattr(args, flag, value)
         out.append(f"algorithm.method={args.method}")
     if args.wm:
-        out.append(f"algorithm.world_model={args.wm}")
+        out.append(f"algorithm.world_model='{args.wm}'")          # quoted: YAML reads a bare off as false
     if args.mt:
         out.append(f"algorithm.momentum_target={'true' if args.mt == 'on' else 'false'}")
     for flag, key in (("iterations", "runner.iterations"), ("num_envs", "runner.num_envs"),

@@ -1,0 +1,168 @@
+"""End-to-end tests of train.py: every variant trains two tiny iterations in a subprocess and resumes;
+resume == uninterrupted; Ctrl-C saves; a NaN loss stops the run naming the loss; bad input fails in one line."""
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import dynawm  # noqa: E402
+import train  # noqa: E402
+
+# Tiny and single-threaded: flat terrain, 8 robots (2 students), 8 steps, small nets, one core each.
+TINY = ["env.terrain.mode=flat", "env.sim.nthread=1", "runner.torch_threads=1", "runner.save_interval=2",
+        "runner.pc_corr_interval=1", "algorithm.num_steps=8", "algorithm.num_epochs=2",
+        "algorithm.num_minibatches=2", "algorithm.student_epochs=2", "algorithm.student_minibatches=2",
+        "policy.teacher_encoder=[16]", "policy.student_encoder=[16]", "policy.actor=[16]", "policy.critic=[16]",
+        "policy.world_model.width=16", "policy.predictor=[8]", "policy.latent_dim=8"]
+VARIANTS = [[f"--wm={wm}", f"--mt={mt}"] for wm in ("res", "resnet", "mlp", "off") for mt in ("on", "off")] + \
+           [["--method=cts"], ["--method=rma"], ["--method=robust"]]
+TIMING = {"wall_s", "collect_s", "update_s", "steps_per_s"}
+
+
+def cmd(*args):
+    sets = [a for s in TINY for a in ("--set", s)]
+    return [sys.executable, os.path.join(ROOT, "train.py"), "--num-envs", "8", "--no-progress", *sets, *args]
+
+
+def run(*args, timeout=120):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run(cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
+
+
+def rows(run_dir):
+    with open(os.path.join(run_dir, "metrics.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def main_in_process(*args):
+    """train.main in this process (torch already imported: ~4 s less than a subprocess)."""
+    return train.main(["--num-envs", "8", "--no-progress", *[a for s in TINY for a in ("--set", s)], *args])
+
+
+def test_every_variant_trains_and_resumes(tmp_path):
+    dirs = {tuple(v): str(tmp_path / "_".join(a.strip("-").replace("=", "-") for a in v)) for v in VARIANTS}
+    with ThreadPoolExecutor(max_workers=3) as pool:                  # 3 single-threaded runs on 2 cores
+        procs = list(pool.map(lambda v: run(*v, "--iterations", "2", "--run-dir", dirs[tuple(v)]), VARIANTS))
+    for variant, proc in zip(VARIANTS, procs):
+        assert proc.returncode == 0, f"{variant}: {proc.stderr[-2000:]}"
+        d = dirs[tuple(variant)]
+        assert torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)["iteration"] == 2
+        assert main_in_process("--resume", os.path.join(d, "checkpoints", "last.pt"), "--iterations", "3",
+                               "--run-dir", d) == 0, variant
+        ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)
+        assert ck["iteration"] == 3 and {"model", "optimizer", "rng", "env_state"} <= set(ck)
+        cfg, agent, _ = dynawm.load_checkpoint(os.path.join(d, "checkpoints", "policy.pt"))
+        r = rows(d)
+        assert [int(x["iteration"]) for x in r] == [1, 2, 3], variant
+        assert all(x["loss_ppo_t"] != "" and x["loss_value"] != "" for x in r), variant
+        assert os.path.isfile(os.path.join(d, "curves.png")) and os.path.isfile(os.path.join(d, "config.yaml"))
+        method, wm, mt = dynawm.resolve_variant(cfg["algorithm"])
+        assert (r[-1].get("loss_pred", "") != "") == (wm != "off"), variant
+        assert (r[-1].get("loss_moment", "") != "") == mt, variant
+        assert (r[-1].get("loss_mse", "") != "") == (method in ("dynawm", "cts")), variant
+        if method == "rma":
+            assert agent.student_encoder is None and ck["variant"] == "rma"
+        if method == "robust":
+            assert agent.teacher_encoder is None and "priv_norm" not in ck["model"]
+
+
+def test_resume_matches_uninterrupted_run(tmp_path):
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        full, half = pool.map(lambda x: run(*x), [["--iterations", "4", "--run-dir", a],
+                                                  ["--iterations", "2", "--run-dir", b]])
+    assert full.returncode == 0 and half.returncode == 0, full.stderr[-2000:] + half.stderr[-2000:]
+    rest = run("--resume", os.path.join(b, "checkpoints", "last.pt"), "--iterations", "4", "--run-dir", b)
+    assert rest.returncode == 0, rest.stderr[-2000:]
+    ca = torch.load(os.path.join(a, "checkpoints", "last.pt"), weights_only=True)
+    cb = torch.load(os.path.join(b, "checkpoints", "last.pt"), weights_only=True)
+    assert ca["iteration"] == cb["iteration"] == 4
+    for net in ca["model"]:
+        for k, v in ca["model"][net].items():
+            assert torch.equal(v, cb["model"][net][k]), f"{net}.{k} differs after resume"
+    for name in ca["optimizer"]:
+        for pid, st in ca["optimizer"][name]["state"].items():
+            for k, v in st.items():
+                assert torch.equal(v, cb["optimizer"][name]["state"][pid][k]), f"optimizer {name} {k}"
+    ea, eb = dynawm.from_saveable(ca["env_state"]), dynawm.from_saveable(cb["env_state"])
+    np.testing.assert_array_equal(ea["env"]["sim"]["qpos"], eb["env"]["sim"]["qpos"])
+    assert torch.equal(ca["rng"]["torch"], cb["rng"]["torch"])
+    ra, rb = rows(a), rows(b)
+    assert len(ra) == len(rb) == 4
+    for x, y in zip(ra, rb):
+        assert {k: v for k, v in x.items() if k not in TIMING} == {k: v for k, v in y.items() if k not in TIMING}
+
+
+def test_ctrl_c_saves_and_exits_cleanly(tmp_path):
+    d = str(tmp_path / "c")
+    proc = subprocess.Popen(cmd("--iterations", "1000", "--run-dir", d), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    metrics = os.path.join(d, "metrics.csv")
+    deadline = time.time() + 60
+    while time.time() < deadline and not (os.path.isfile(metrics) and len(rows(d)) >= 1):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-2000:]
+    assert "Traceback" not in err and "interrupted: saved iteration" in err
+    ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)
+    assert ck["iteration"] == len(rows(d)) < 1000
+
+
+def test_nan_loss_stops_with_the_loss_named(tmp_path, monkeypatch, capsys):
+    real_step = train.WheelLeggedEnv.step
+    calls = {"n": 0}
+
+    def step(self, actions):                          # rewards turn NaN in the third iteration (8 steps each)
+        obs, rew, done, info = real_step(self, actions)
+        calls["n"] += 1
+        return obs, (rew * np.nan if calls["n"] > 16 else rew), done, info
+
+    monkeypatch.setattr(train.WheelLeggedEnv, "step", step)
+    d = str(tmp_path / "n")
+    code = main_in_process("--iterations", "5", "--run-dir", d)
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "loss_ppo is nan" in err and "at iteration 3" in err
+    ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)
+    assert ck["iteration"] == 2                       # the last good checkpoint (save_interval 2) stays
+    assert len(rows(d)) == 2
+
+
+def test_bad_input_fails_in_one_line(tmp_path, capsys):
+    def one_line_error(*args):
+        code = main_in_process(*args, "--iterations", "1", "--run-dir", str(tmp_path / "x"))
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
+        return err
+
+    assert "algorithm.taux" in one_line_error("--set", "algorithm.taux=0.9")
+    assert "--method cts needs --wm off" in one_line_error("--method", "cts", "--wm", "res")
+    (tmp_path / "junk.pt").write_text("junk")
+    assert "not a DynaWM checkpoint" in one_line_error("--resume", str(tmp_path / "junk.pt"))
+    assert "not found" in one_line_error("--resume", str(tmp_path / "missing.pt"))
+    # the subprocess path prints the same single line and no traceback
+    proc = run("--set", "policy.nope=1", "--iterations", "1", "--run-dir", str(tmp_path / "y"))
+    assert proc.returncode == 2 and proc.stderr.strip() == "error: unknown config key 'policy.nope'"
+
+
+def test_paper_profile_and_flags_resolve():
+    args = train.parse_args(["--profile", "paper", "--wm", "mlp", "--mt", "off", "--seed", "7"])
+    cfg = train.resolve_config(args)
+    assert cfg["runner"]["num_envs"] == 4000 and cfg["algorithm"]["student_every"] == 4       # 3000/1000
+    assert cfg["policy"]["actor"] == [512, 256, 128] and cfg["policy"]["teacher_encoder"] == [512, 256]
+    assert cfg["algorithm"]["world_model"] == "mlp" and cfg["algorithm"]["momentum_target"] is False
+    assert cfg["runner"]["seed"] == 7
+    cts = train.resolve_config(train.parse_args(["--method", "cts"]))
+    assert dynawm.variant_name(cts) == "cts"
+    with pytest.raises(train.ConfigError, match="unknown profile"):
+        train.resolve_config(train.parse_args(["--profile", "nope"]))
