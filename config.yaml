@@ -45,7 +45,7 @@ env:
     curriculum: true          # move robots between levels by distance covered
     init_max_level: 4         # robots start on levels 0..this
     stairs:                   # mode: stairs (evaluation); robot i runs on lane i % len(lanes)
-      horizontal_scale: auto  # m, or auto: the coarsest spacing <= 0.025 m that makes every tread exact
+      horizontal_scale: 0.01  # m, spacing of the height map for scans and labels; MuJoCo collides with boxes
       lane_width: 2.0         # m
       border: 2.0             # m
       run_up: 2.0             # m of flat ground before the first riser

@@ -212,7 +212,7 @@ class Terrain:
             if set(lane) != keys:
                 bad = sorted(set(lane) ^ keys)
                 raise ConfigError(f"env.terrain.stairs.lanes[{i}]: unknown or missing keys {bad}")
-        hs = self.hs = self._stairs_spacing(cfg)
+        hs = self.hs = cfg["horizontal_scale"]
         profiles = []
         for lane in lanes:
             x = cfg["run_up"]
@@ -236,7 +236,17 @@ class Terrain:
         self.lane_y = (np.arange(len(lanes)) + 0.5) * lane_w
         self.origins = np.zeros((1, len(lanes), 3))
         self.labels = np.zeros((1, len(lanes)))
+        self.boxes = []     # (centre xyz, half sizes xyz) of the solid steps and lips MuJoCo collides with
         for i, (edges, tops, top_x, lane) in enumerate(profiles):
+            y_half = lane_w / 2
+            for k, (x0, top) in enumerate(zip(edges, tops)):
+                x1 = edges[k + 1] if k + 1 < len(edges) else length
+                # solid from 0.1 m under the ground up to the tread
+                self.boxes.append((((x0 + x1) / 2, self.lane_y[i], (top - 0.1) / 2),
+                                   ((x1 - x0) / 2, y_half, (top + 0.1) / 2)))
+                if lane["lip"] > 0:   # one height-map sample wide, as in the height map
+                    self.boxes.append(((x0 + hs / 2, self.lane_y[i], top + lane["lip"] / 2),
+                                       (hs / 2, y_half, lane["lip"] / 2)))
             # a step's rise sits at its edge: samples at x >= edge take that step's height
             idx = np.searchsorted(edges, xs + 1e-9, side="right") - 1
             prof = np.where(idx >= 0, tops[np.clip(idx, 0, None)], 0.0)
@@ -248,19 +258,6 @@ class Terrain:
             self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)
             self.labels[0, i] = lane["riser"]
         self.types = [f"lane{i}" for i in range(len(lanes))]
-
-    @staticmethod
-    def _stairs_spacing(cfg) -> float:
-        """The lanes' sample spacing: as configured, or for "auto" the coarsest spacing of at most
-        2.5 cm that every tread, the run-up and the start are whole multiples of (1 cm with noisy
-        treads). Collision cost grows fast with resolution: 0.01 m costs 3x 0.02 m per physics step."""
-        if cfg["horizontal_scale"] != "auto":
-            return float(cfg["horizontal_scale"])
-        if any(lane["tread_noise"] > 0 for lane in cfg["lanes"]):
-            return 0.01
-        mm = [round(v * 1000) for v in [lane["tread"] for lane in cfg["lanes"]] + [cfg["run_up"], cfg["start_x"]]]
-        g = int(np.gcd.reduce(mm))
-        return max(d for d in range(1, 26) if g % d == 0) / 1000
 
     # -- queries -------------------------------------------------------------------------------
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -274,7 +271,17 @@ class Terrain:
         return self._min4.ravel()[i * ny + j]
 
     def add_to_spec(self, spec: mujoco.MjSpec):
-        """Add the height field asset and its geom to a robot spec."""
+        """Add the terrain to a robot spec: the height field, or for stairs lanes a ground plane and boxes.
+
+        The lanes' steps are boxes: their edges are exact at any tread, and a wheel's collision with a
+        box is analytic, where the height field tests every prism under the wheel (at the 1-2 cm
+        spacing exact treads need, 3-6x the cost of a whole physics step at 5 cm).
+        """
+        if self.mode == "stairs":
+            self._add_geom(spec, "ground", mujoco.mjtGeom.mjGEOM_PLANE, [0, 0, 0], [0, 0, 1])
+            for k, (pos, half) in enumerate(self.boxes):
+                self._add_geom(spec, f"step{k}", mujoco.mjtGeom.mjGEOM_BOX, pos, half)
+            return
         nx, ny = self.heights.shape
         lo, hi = float(self.heights.min()), float(self.heights.max())
         elev = max(hi - lo, 1e-3)
@@ -283,17 +290,21 @@ class Terrain:
         hf.nrow, hf.ncol = ny, nx            # MuJoCo: rows run along y, columns along x
         hf.size = [(nx - 1) * self.hs / 2, (ny - 1) * self.hs / 2, elev, 1.0]
         hf.userdata = ((self.heights.T - lo) / elev).ravel().astype(np.float32).tolist()
-        g = spec.worldbody.add_geom()
-        g.name = "terrain"
-        g.type = mujoco.mjtGeom.mjGEOM_HFIELD
+        g = self._add_geom(spec, "terrain", mujoco.mjtGeom.mjGEOM_HFIELD,
+                           [self.x0 + (nx - 1) * self.hs / 2, self.y0 + (ny - 1) * self.hs / 2, lo], [0, 0, 0])
         g.hfieldname = "terrain"
-        g.pos = [self.x0 + (nx - 1) * self.hs / 2, self.y0 + (ny - 1) * self.hs / 2, lo]
+
+    @staticmethod
+    def _add_geom(spec, name, kind, pos, size):
+        g = spec.worldbody.add_geom()
+        g.name, g.type, g.pos, g.size = name, kind, list(pos), list(size)
         g.contype, g.conaffinity = 0, 1
         # friction and restitution come from the robot's geoms: friction combines by max (the terrain's
         # is the lowest randomized value) and solref by solmix weight (the terrain's weight is ~0).
         g.friction = [0.1, 0.005, 0.0001]
         g.solmix = 1e-6
         g.rgba = [0.55, 0.6, 0.65, 1]
+        return g
 
 
 # ----------------------------------------------------------------------------------------------

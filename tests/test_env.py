@@ -255,11 +255,15 @@ def test_restitution_mapping():
     assert z[1] == pytest.approx(math.log(2) / math.sqrt(math.pi ** 2 + math.log(2) ** 2))
 
 
-def test_stairs_auto_spacing_keeps_treads_exact():
-    spacing = E.Terrain._stairs_spacing
-    base = {"horizontal_scale": "auto", "run_up": 2.0, "start_x": 0.5}
-    assert spacing(dict(base, lanes=[dict(LANE, tread=0.32)])) == 0.02
-    assert spacing(dict(base, lanes=[dict(LANE, tread=0.35)])) == 0.025
-    assert spacing(dict(base, lanes=[dict(LANE, tread=0.26), dict(LANE, tread=0.35)])) == 0.01
-    assert spacing(dict(base, lanes=[dict(LANE, tread=0.30, tread_noise=0.005)])) == 0.01
-    assert spacing(dict(base, horizontal_scale=0.05, lanes=[dict(LANE)])) == 0.05
+def test_stairs_boxes_match_the_height_map():
+    lanes = [dict(LANE, tread=0.35, riser=0.18, num_steps=3, lip=0.01)]
+    e = make_env(1, overrides=("env.terrain.mode=stairs",), lanes=lanes)
+    m, T = e.model, e.terrain
+    assert m.ngeom == len(e.robot_geoms) + 1 + 3 * 2     # robot, ground plane, 3 steps + 3 lips
+    # every step box's top face is the height map's plateau at its centre
+    for k in range(3):
+        g = m.geom(f"step{2 * k}")
+        x, y, top = g.pos[0], g.pos[1], g.pos[2] + g.size[2]
+        assert top == pytest.approx(0.18 * (k + 1))
+        assert T.height_at(np.array([x]), np.array([y]))[0] == pytest.approx(top, abs=1e-6)
+        assert g.pos[0] - g.size[0] == pytest.approx(2.0 + 0.35 * k)     # the riser sits at its edge
