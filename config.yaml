@@ -114,13 +114,14 @@ algorithm:
   clip_eps: 0.2               # PPO clip ε (eq. 2)
   entropy_coef: 0.01          # entropy bonus on the PPO step (CTS)
   max_grad_norm: 1.0          # gradient-norm clip of every step
-  num_epochs: 5               # Alg. 1 first inner loop: epochs of WM + PPO + value steps
+  num_epochs: 3               # Alg. 1 first inner loop: epochs of WM + PPO + value steps (CTS: 5; 3 keeps the
+                              # CPU update near the collection time, notes/bench_train.md)
   num_minibatches: 4          # minibatches per epoch (each holds 1/M of the teacher and 1/M of the student rows)
   lr_ppo: 1.0e-3              # α_ppo (Alg. 1): PPO and value steps
   desired_kl: 0.01            # adaptive α_ppo on the minibatch KL (CTS/rsl_rl); null = fixed α_ppo
   lr_wm: 1.0e-3               # α_wm (Alg. 1): world model + teacher encoder step on L_pred (eq. 5)
   lr_student: 1.0e-3          # β (Alg. 1): student encoder + predictor step
-  student_epochs: 5           # Alg. 1 second inner loop, over the student samples D^s
+  student_epochs: 3           # Alg. 1 second inner loop, over the student samples D^s (paper profile: 5)
   student_minibatches: 4      # minibatches per student epoch
   tau: 0.99                   # τ of the momentum target EMA (eq. 8), paper range [0.9, 0.99]
   lambda_mse: 1.0             # λ, weight of L_mse (eq. 10) in L_moment + λ·L_mse (paper gives no value)
@@ -128,7 +129,8 @@ algorithm:
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]
   # actor/critic (profile `paper` below). The CPU default is smaller, chosen from notes/bench_train.md.
-  activation: elu             # encoders, actor, critic, predictor (CTS)
+  activation: relu            # encoders, actor, critic, predictor. CTS uses elu (profile `paper`); relu is
+                              # 10% faster on CPU, where elu's exp is the largest non-matmul cost (bench_train.md)
   latent_dim: 32              # size of zᵗ, zˢ (CTS)
   normalize_latent: true      # L2-normalize zᵗ and zˢ (CTS re-implementations)
   teacher_encoder: [128, 64]  # E_θᵗ hidden widths, s_t -> zᵗ
@@ -163,3 +165,6 @@ runner:
       - policy.actor=[512, 256, 128]
       - policy.critic=[512, 256, 128]
       - policy.world_model.width=512
+      - policy.activation=elu
+      - algorithm.num_epochs=5
+      - algorithm.student_epochs=5

@@ -173,10 +173,10 @@ def plot_curves(metrics_path: str, out_path: str) -> None:
         for key in keys:
             x, y = series(key)
             if x:
-                ax.plot(x, y, label=key)
+                ax.plot(x, y, label=key, marker="." if len(x) < 30 else None)
         ax.set_title(title)
         ax.set_xlabel("iteration")
-        if len(keys) > 1:
+        if len(keys) > 1 and ax.lines:
             ax.legend()
     fig.tight_layout()
     fig.savefig(out_path, dpi=90)
