@@ -285,6 +285,7 @@ class DynaWM:
         buf = buf or Rollout(ag, T, N, env.num_actions, self.device)
         log_std = ag.actor.log_std.detach()
         buf.log_std.copy_(log_std)
+        buf.timeout_values.zero_()                       # only time-out entries are written below
         for t in range(T):
             o, s, h = self._to(obs["obs"]), self._to(obs["privileged"]), self._to(obs["obs_history"])
             ag.obs_norm.update(o)

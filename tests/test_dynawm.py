@@ -249,6 +249,9 @@ def test_collect_groups_history_and_timeout_bootstrap():
     assert torch.allclose(buf.mean[0, 0:1], m_s, atol=1e-6) and torch.allclose(buf.mean[0, 1:2], m_t, atol=1e-6)
     assert buf.hist.shape == (4, 8, H, NUM_OBS)
     np.testing.assert_allclose(buf.terrain_label[0], env.terrain_label)
+    # the buffer is reused: the next rollout (no time-outs in it) must not keep the old bootstrap value
+    buf, _ = tr.collect(env, env.reset(), buf)
+    assert buf.timeout_values.count_nonzero() == 0
 
 
 def test_methods_build_the_right_networks():
