@@ -138,15 +138,16 @@ def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
     if metric is None:
         return {}
     labels = buf.terrain_label.reshape(-1)
-    rows = torch.arange(0, labels.size, max(1, labels.size // max_samples))[:max_samples]  # strided: no RNG use
+    rows = np.arange(0, labels.size, max(1, labels.size // max_samples))[:max_samples]  # strided: no RNG use
+    idx = torch.as_tensor(rows, device=buf.obs.device)
     out = {}
     with torch.no_grad():
         if agent.teacher_encoder is not None:
-            z = agent.teacher_encoder(buf.priv.flatten(0, 1)[rows])
-            out["pc_corr_teacher"] = float(metric(z.cpu().numpy(), labels[rows.numpy()]))
+            z = agent.teacher_encoder(buf.priv.flatten(0, 1)[idx])
+            out["pc_corr_teacher"] = float(metric(z.cpu().numpy(), labels[rows]))
         if agent.student_encoder is not None:
-            z = agent.student_encoder(buf.hist.flatten(0, 1)[rows])
-            out["pc_corr_student"] = float(metric(z.cpu().numpy(), labels[rows.numpy()]))
+            z = agent.student_encoder(buf.hist.flatten(0, 1)[idx])
+            out["pc_corr_student"] = float(metric(z.cpu().numpy(), labels[rows]))
     return out
 
 
@@ -293,10 +294,11 @@ class Run:
             if stop["requested"]:                       # second Ctrl-C: leave now, the last checkpoint stays
                 raise KeyboardInterrupt
             stop["requested"] = True
-            print("\nCtrl-C: finishing this iteration, then saving (Ctrl-C again: quit without saving)",
-                  file=sys.stderr)
+            print(f"\n{signal.Signals(signum).name}: finishing this iteration, then saving "
+                  "(Ctrl-C again: quit without saving)", file=sys.stderr)
 
-        old_handler = signal.signal(signal.SIGINT, on_sigint)
+        # SIGTERM (a scheduler's or `timeout`'s stop) is treated like a first Ctrl-C
+        old_handlers = {sig: signal.signal(sig, on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
         total, bar, buf, t_start = run["iterations"], None, None, time.time()
         if progress:
             from tqdm import tqdm
@@ -339,7 +341,8 @@ class Run:
             print(f"\nquit without saving; the last checkpoint stays in {self.ckpt_dir}", file=sys.stderr)
             return 130
         finally:
-            signal.signal(signal.SIGINT, old_handler)
+            for sig, handler in old_handlers.items():
+                signal.signal(sig, handler)
             if bar is not None:
                 bar.close()
 

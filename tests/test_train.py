@@ -102,7 +102,8 @@ def test_resume_matches_uninterrupted_run(tmp_path):
         assert {k: v for k, v in x.items() if k not in TIMING} == {k: v for k, v in y.items() if k not in TIMING}
 
 
-def test_ctrl_c_saves_and_exits_cleanly(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_saves_and_exits_cleanly(tmp_path, sig):
     d = str(tmp_path / "c")
     proc = subprocess.Popen(cmd("--iterations", "1000", "--run-dir", d), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"))
@@ -110,7 +111,7 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path):
     deadline = time.time() + 60
     while time.time() < deadline and not (os.path.isfile(metrics) and len(rows(d)) >= 1):
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err[-2000:]
     assert "Traceback" not in err and "interrupted: saved iteration" in err
