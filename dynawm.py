@@ -221,7 +221,7 @@ class Rollout:
 
     def __init__(self, agent: Agent, num_steps: int, num_envs: int, num_actions: int, device):
         T, N = num_steps, num_envs
-        z = lambda *shape, dtype=torch.float32: torch.zeros(*shape, dtype=dtype, device=device)
+        z = lambda *shape: torch.zeros(*shape, device=device)
         self.obs = z(T, N, agent.num_obs)
         self.hist = z(T, N, agent.history_len, agent.num_obs) if agent.student_encoder is not None else None
         self.priv = z(T, N, agent.num_privileged) if agent.priv_norm is not None else None
@@ -252,13 +252,17 @@ class DynaWM:
         lrs = {"ppo": alg["lr_ppo"], "value": alg["lr_ppo"]}
         if agent.world_model is not None:
             self.params["wm"] = [*agent.teacher_encoder.parameters(), *agent.world_model.parameters()]
-            lrs["wm"] = alg["lr_wm"]
         if agent.has_student_group:
             self.params["student"] = [*agent.student_encoder.parameters(),
                                       *(agent.predictor.parameters() if agent.momentum else [])]
             lrs["student"] = alg["lr_student"]
         # fused Adam: one kernel per step instead of a loop over tensors (4x faster on CPU for these nets)
-        self.optimizers = {k: torch.optim.Adam(p, lr=lrs[k], fused=True) for k, p in self.params.items()}
+        self.optimizers = {k: torch.optim.Adam(p, lr=lrs[k], fused=True) for k, p in self.params.items()
+                           if k != "wm"}
+        if "wm" in self.params:         # param group 0: θᵗ (its lr follows the KL schedule, see _adapt_lr), 1: ω
+            self.optimizers["wm"] = torch.optim.Adam(
+                [{"params": list(agent.teacher_encoder.parameters()), "lr": min(alg["lr_wm"], alg["lr_ppo"])},
+                 {"params": list(agent.world_model.parameters())}], lr=alg["lr_wm"], fused=True)
 
     def _to(self, x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x, device=self.device)
@@ -336,7 +340,13 @@ class DynaWM:
         opt.step()
 
     def _adapt_lr(self, kl: float) -> None:
-        """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps."""
+        """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps.
+
+        The world-model step moves the policy too, through θᵗ: measured here, one epoch of L_pred steps at
+        α_wm = 1e-3 alone gave KL ≈ 0.007 (notes/choices_train.md), so with a fixed α_wm the schedule shrank
+        α_ppo to its floor and PPO stopped learning. So the θᵗ group of the 'wm' optimizer runs at
+        min(α_wm, α_ppo): the world model never moves the teacher encoder faster than PPO may. ω keeps α_wm.
+        """
         target = self.alg["desired_kl"]
         if target is None:
             return
@@ -348,6 +358,8 @@ class DynaWM:
         for name in ("ppo", "value"):
             for g in self.optimizers[name].param_groups:
                 g["lr"] = lr
+        if "wm" in self.optimizers:
+            self.optimizers["wm"].param_groups[0]["lr"] = min(self.alg["lr_wm"], lr)
 
     def update(self, buf: Rollout) -> dict:
         """Algorithm 1 lines 6-18 on one rollout; returns {log tag: mean value over the minibatches}."""
@@ -439,6 +451,8 @@ class DynaWM:
 
         out = {k: float(np.mean(v)) for k, v in logs.items()}
         out["lr_ppo"] = self.optimizers["ppo"].param_groups[0]["lr"]
+        if "wm" in self.optimizers:
+            out["lr_wm_teacher_encoder"] = self.optimizers["wm"].param_groups[0]["lr"]
         out["action_std"] = ag.actor.log_std.exp().mean().item()
         return out
 

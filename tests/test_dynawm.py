@@ -225,6 +225,20 @@ def test_update_routes_each_loss_to_its_own_networks():
     assert not _same(ag.teacher_encoder, snaps["teacher_encoder"]) and not _same(ag.actor, snaps["actor"])
 
 
+def test_kl_schedule_also_limits_the_world_models_teacher_encoder_step():
+    cfg, ag, tr = make(8, "algorithm.lr_ppo=1.0e-3", "algorithm.lr_wm=2.0e-3", "algorithm.desired_kl=0.01")
+    wm = tr.optimizers["wm"].param_groups
+    assert [g["lr"] for g in wm] == [1e-3, 2e-3]                     # θᵗ at min(α_wm, α_ppo), ω at α_wm
+    assert {id(p) for p in wm[0]["params"]} == {id(p) for p in ag.teacher_encoder.parameters()}
+    tr._adapt_lr(0.05)                                               # KL > 2·target: α_ppo / 1.5
+    assert tr.optimizers["ppo"].param_groups[0]["lr"] == pytest.approx(1e-3 / 1.5)
+    assert tr.optimizers["value"].param_groups[0]["lr"] == pytest.approx(1e-3 / 1.5)
+    assert wm[0]["lr"] == pytest.approx(1e-3 / 1.5) and wm[1]["lr"] == 2e-3
+    for _ in range(5):
+        tr._adapt_lr(0.001)                                          # KL < target/2: α_ppo · 1.5, θᵗ capped at α_wm
+    assert wm[0]["lr"] == 2e-3 and tr.optimizers["ppo"].param_groups[0]["lr"] > 2e-3
+
+
 # ------------------------------------------------------------------ rollout storage
 def test_collect_groups_history_and_timeout_bootstrap():
     cfg, ag, tr = make(8)
