@@ -397,7 +397,8 @@ class DynaWM:
                 mb_hist = b_hist[mb] if ag.method == "robust" else None   # robust acts and values on history
 
                 # lines 8-9: world model and teacher encoder, ϖ = (θᵗ, ω) ← ϖ − α_wm ∇L_pred (eq. 5);
-                # the actor-critic is fixed: only θᵗ and ω are in the 'wm' optimizer.
+                # the actor-critic is fixed: only θᵗ and ω are in the 'wm' optimizer (θᵗ's rate is
+                # min(α_wm, α_ppo), see _adapt_lr).
                 if ag.world_model is not None:
                     L_pred = loss_pred(ag, mb_priv, mb_actions, b_next_priv[mb], b_wm_valid[mb])
                     self._step("wm", "loss_pred", L_pred)

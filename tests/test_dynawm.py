@@ -320,7 +320,7 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
         assert torch.equal(ag2.act_teacher(priv, obs), ag.act_teacher(priv, obs))
         assert torch.equal(ag2.target_encoder(hist), ag.target_encoder(hist))
     slim = str(tmp_path / "slim.pt")
-    D.save_checkpoint(slim, D.slim_checkpoint(raw))
+    D.main(["--slim", path, slim])
     assert not {"optimizer", "rng", "env_state"} & set(torch.load(slim, weights_only=True))
     D.load_checkpoint(slim)
     with pytest.raises(FileNotFoundError, match="not found"):
