@@ -1234,37 +1234,11 @@ def _write_frames(path: str, frames: list, fps: float, log=print) -> str:
     return gif
 
 
-def _render_model(env, stride_x: int = 2, stride_y: int = 25):
-    """A model for drawing only: robot.xml with the robot geoms exactly as simulated, on a copy of
-    the terrain subsampled along the lanes (y) and slightly across (x). Software GL spends its time
-    on the height field's triangles; the full-resolution one costs ~1 s a frame."""
-    import mujoco
-    import env as envmod
-    spec = mujoco.MjSpec.from_file(envmod.ROBOT_XML)
-    for g in spec.geoms:  # the env may change geoms at build time (e.g. sphere wheels)
-        if g.name:
-            gid = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_GEOM, g.name)
-            if gid >= 0:
-                g.type = mujoco.mjtGeom(int(env.model.geom_type[gid]))
-                g.size = env.model.geom_size[gid].copy()
-    t = env.terrain
-    h = t.heights[::stride_x, ::stride_y]
-    nx, ny = h.shape
-    hx, hy = t.hs * stride_x, t.hs * stride_y
-    lo, elev = float(h.min()), max(float(h.max() - h.min()), 1e-3)
-    hf = spec.add_hfield()
-    hf.name = "terrain_render"
-    hf.nrow, hf.ncol = ny, nx
-    hf.size = [(nx - 1) * hx / 2, (ny - 1) * hy / 2, elev, 1.0]
-    hf.userdata = ((h.T - lo) / elev).ravel().astype(np.float32).tolist()
-    geom = spec.worldbody.add_geom()
-    geom.type = mujoco.mjtGeom.mjGEOM_HFIELD
-    geom.hfieldname = "terrain_render"
-    geom.pos = [t.x0 + (nx - 1) * hx / 2, t.y0 + (ny - 1) * hy / 2, lo]
-    geom.rgba = [0.55, 0.6, 0.65, 1]
-    m = spec.compile()
-    if m.nq != env.model.nq:
-        raise EvalError(f"render model has nq={m.nq}, the simulated one {env.model.nq}")
+def _render_model(env):
+    """A model for drawing only: a copy of the simulated one (the stairs lanes are boxes on a plane,
+    cheap to draw even with software GL), with a brighter headlight."""
+    import copy
+    m = copy.deepcopy(env.model)
     m.vis.headlight.ambient[:] = 0.35
     m.vis.headlight.diffuse[:] = 0.6
     return m
