@@ -355,7 +355,7 @@ def mean_std(values) -> dict:
 
 
 # ==============================================================================================
-# Evaluation protocol (the paper states none; see notes/eval_protocol.md)
+# Evaluation protocol (the paper states none; README.md, "Evaluation")
 # ==============================================================================================
 ROOT = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(ROOT, "paper_results.json")
@@ -371,7 +371,7 @@ PROTOCOL = {
     # Table II grid: every (tread, riser) is one lane of straight ascending stairs.
     "treads_m": [0.26, 0.32, 0.35],
     "risers_m": [0.12, 0.16, 0.18, 0.20],
-    "num_steps": 10,                 # ascending steps per flight (issue: >= 10)
+    "num_steps": 10,                 # ascending steps per flight (at least 10)
     "command_vx_m_s": 0.5,           # fixed forward command, yaw rate 0 (inside Table IV's range)
     "goal_past_top_m": 0.5,          # success line: this far onto the top landing
     "time_factor": 2.0,              # time limit = factor x (start-to-goal distance / command)
@@ -382,6 +382,8 @@ PROTOCOL = {
                            "command_vx_m_s": 0.3, "friction": [0.55, 0.75]},
         "flight_20cm": {"lane": _lane(0.30, 0.20, 13), "command_vx_m_s": 0.2, "friction": [0.2, 0.4]},
     },
+    # Flat-ground tracking: training commands, one 20 s episode per robot.
+    "flat": {"episode_s": 20.0},
     # Representation probe (Table I, PCA figure).
     "probe": {"risers_m": [round(0.02 * k, 2) for k in range(11)], "tread_m": 0.30, "num_steps": 10,
               "start_before_first_riser_m": 0.3, "window_before_first_riser_m": 0.5,
@@ -567,6 +569,44 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
 
+def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
+             randomize=False, overrides=(), max_time_s=None) -> dict:
+    """Flat-ground command tracking: each robot's first episode under the training command ranges.
+
+    Returns the mean over robots and steps of the two tracking terms' values (Table III's exp
+    kernels: 1 is perfect tracking, so these are fractions of their maximum) and the percentage of
+    robots whose episode ended in a termination rather than the time limit.
+    """
+    import env as envmod
+    c = copy.deepcopy(cfg_env)
+    c["terrain"]["mode"] = "flat"
+    c["terrain"]["curriculum"] = False
+    c["episode_length_s"] = float(min(PROTOCOL["flat"]["episode_s"], max_time_s or np.inf))
+    c["observation"]["noise"]["enabled"] = bool(noise)
+    c["randomization"]["enabled"] = bool(randomize)
+    if overrides:
+        try:
+            c = envmod.apply_overrides({"env": c}, list(overrides))["env"]
+        except envmod.ConfigError as e:
+            raise EvalError(str(e)) from None
+    env = make_env(c, num_agents, seed, ckpt)
+    act = make_actor(agent, policy)
+    obs = env.reset()
+    active, fell = np.ones(num_agents, bool), np.zeros(num_agents, bool)
+    lin, ang, steps = np.zeros(num_agents), np.zeros(num_agents), np.zeros(num_agents)
+    while active.any():
+        obs, _, done, info = env.step(act(obs))
+        live = active & ~done          # the state after a done belongs to the next episode
+        lin += np.where(live, env._reward_tracking_lin_vel(), 0.0)
+        ang += np.where(live, env._reward_tracking_ang_vel(), 0.0)
+        steps += live
+        fell |= active & done & ~info["time_outs"]
+        active &= ~done
+    steps = np.maximum(steps, 1)
+    return {"tracking_lin_vel": float(np.mean(lin / steps)), "tracking_ang_vel": float(np.mean(ang / steps)),
+            "fell": 100.0 * float(fell.mean())}
+
+
 def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
               randomize=False, overrides=(), max_time_s=None) -> dict:
     """Latents of both encoders on the same steps, on lanes with risers 0-0.20 m and friction
@@ -711,21 +751,13 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     cfg_env = cfg["env"]
     kw = dict(noise=noise, randomize=randomize, overrides=overrides, max_time_s=max_time_s)
     lanes = grid_lanes()
-    grid_runs, t5_runs, probe_runs = [], {k: [] for k in PROTOCOL["table5"]}, []
+    grid_runs, t5_runs, probe_runs, flat_runs = [], {k: [] for k in PROTOCOL["table5"]}, [], []
     t_start = time.time()
     for r in range(runs):
         s = seed + 1000 * r
-        # one env per tread: the env picks the coarsest height-field spacing that keeps the
-        # treads exact, and 26/32/35 cm together would force 1 cm (3x slower collisions)
-        parts = []
-        for k, tread in enumerate(PROTOCOL["treads_m"]):
-            sub = [ln for ln in lanes if ln["tread"] == tread]
-            parts.append(run_stairs(agent, policy, ckpt, cfg_env, sub, agents, PROTOCOL["command_vx_m_s"],
-                                    s + 10 * k, **kw))
-            parts[-1]["lane"] = np.asarray([lanes.index(sub[i]) for i in parts[-1]["lane"]])
-        grid_runs.append({key: (np.concatenate([q[key] for q in parts]) if key != "motion" else
-                                {m: np.concatenate([q["motion"][m] for q in parts]) for m in parts[0]["motion"]})
-                          for key in parts[0]})
+        flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw))
+        log(f"run {r + 1}/{runs}: flat-ground tracking done ({time.time() - t_start:.0f} s)")
+        grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s, **kw))
         log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
         for name, sc in PROTOCOL["table5"].items():
             t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents, sc["command_vx_m_s"],
@@ -765,6 +797,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
                      "stairs_scene": {k: v for k, v in stairs_scene().items() if k != "lanes"}},
         "success": {"grid": grid, "by_riser": by_riser},
         "table5": table5,
+        "flat": {k: mean_std([run[k] for run in flat_runs]) for k in flat_runs[0]},
         "representation": {**aggregate_representation(rep_runs), "per_run": rep_runs},
         "wall_time_s": round(time.time() - t_start, 1),
     }
@@ -853,7 +886,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                    + ("; **quick mode: episodes capped at %.0f s, not the paper protocol**" % pr["max_time_s"]
                       if pr.get("max_time_s") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
-            "(paper_results.json); protocol in notes/eval_protocol.md.", ""]
+            "(paper_results.json); protocol in README.md, \"Evaluation\".", ""]
 
     out += ["## Table I: representations (PCA analysis)", "",
             "| Target | Encoder | PC-Corr. ↑ | Linear Prob. ↑ | CCA ↑ | Paper PC-Corr. | Paper Linear Prob. | Paper CCA |",
@@ -904,6 +937,15 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             refs = [_fmt_paper(v, 1) for v in ref] if ref else ["–"] * len(risers)
             out.append(f"| {r['method_label']} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
                        + " | ".join(refs) + " |")
+
+    out += ["", "## Flat-ground tracking (training commands, one 20 s episode per robot)", "",
+            "| Method | v_x tracking (fraction of max) ↑ | ω_z tracking (fraction of max) ↑ | Fell (%) ↓ |",
+            "|---|---|---|---|"]
+    for r in results_list:
+        f = r.get("flat")
+        if f:
+            out.append(f"| {r['method_label']} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
+                       f"{_fmt(f['fell'], 1)} |")
 
     out += ["", "## Table V style scenes (simulated; the paper's were on the real robot, 5 trials)", "",
             "| Scene | Method | Riser (cm) | Friction | Command (m/s) | Success (%) | E_smooth ↓ | E_acc ↓ | E_engy ↓ "

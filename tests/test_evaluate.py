@@ -15,7 +15,7 @@ import env as E  # noqa: E402
 import evaluate as ev  # noqa: E402
 
 RESULT_KEYS = {"format_version", "checkpoint", "variant", "method", "method_label", "paper_key", "iteration",
-               "policy", "robot", "protocol", "success", "table5", "representation", "wall_time_s"}
+               "policy", "robot", "protocol", "success", "table5", "flat", "representation", "wall_time_s"}
 CELL_KEYS = {"success", "success_per_run", "fell", "stalled", "left_lane", "e_smooth", "e_acc", "e_engy",
              "time_to_goal_s", "robots_per_run"}
 
@@ -71,6 +71,9 @@ def test_quick_writes_every_output_with_documented_keys(quick_out):
         assert rep[enc]["effective_rank"]["mean"] is not None
         assert len(rep[enc]["singular_values_mean"]) == 32
     assert set(rep["cca"]) == {"first", "mean"}
+    flat = res["flat"]
+    assert set(flat) == {"tracking_lin_vel", "tracking_ang_vel", "fell"}
+    assert 0.0 <= flat["tracking_lin_vel"]["mean"] <= 1.0 and 0.0 <= flat["fell"]["mean"] <= 100.0
     assert 0.0 <= rep["cca"]["mean"]["mean"] <= rep["cca"]["first"]["mean"] <= 1.0
     assert res["protocol"]["runs"] == 1 and res["protocol"]["max_time_s"] == 4.0
 
@@ -232,3 +235,20 @@ def test_run_stairs_outcomes_on_the_real_env(trained_ckpt, monkeypatch):
     out = ev.run_stairs(agent, "student", ckpt, cfg["env"], lanes, 2, 0.5, 0, max_time_s=0.3)
     for key in ("e_smooth", "e_acc", "e_engy"):
         assert np.isfinite(out["motion"][key]).all() and (out["motion"][key] > 0).all(), key
+
+
+def test_run_flat_counts_falls_and_tracking(trained_ckpt):
+    """A policy that holds the default pose cannot balance: every robot falls, and tracking is
+    measured only before the fall."""
+    cfg, agent, ckpt = ev.load_agent(trained_ckpt)
+
+    class Still:
+        method = agent.method
+
+        def act_student(self, hist, obs):
+            import torch
+            return torch.zeros(obs.shape[0], 8)
+
+    res = ev.run_flat(Still(), "student", ckpt, cfg["env"], 6, seed=0)
+    assert res["fell"] == pytest.approx(100.0)
+    assert 0.0 < res["tracking_lin_vel"] < 1.0
