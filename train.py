@@ -164,7 +164,8 @@ def plot_curves(metrics_path: str, out_path: str) -> None:
 
     def series(key):
         pts = [(int(r["iteration"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
-        return ([p[0] for p in pts], [p[1] for p in pts]) if pts else ([], [])
+        pts = [p for p in pts if np.isfinite(p[1])]      # PC-corr is nan where every label is equal (flat)
+        return [p[0] for p in pts], [p[1] for p in pts]
 
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     panels = [("(a) prediction loss L_pred", ["loss_pred"]), ("(b) episode reward", ["ep_return"]),
@@ -177,8 +178,12 @@ def plot_curves(metrics_path: str, out_path: str) -> None:
                 ax.plot(x, y, label=key, marker="." if len(x) < 30 else None)
         ax.set_title(title)
         ax.set_xlabel("iteration")
+        if keys == ["loss_pred"] and ax.lines:
+            ax.set_yscale("log")
         if len(keys) > 1 and ax.lines:
             ax.legend()
+        if not ax.lines:
+            ax.text(0.5, 0.5, "no data yet", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(out_path, dpi=90)
     plt.close(fig)
