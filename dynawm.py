@@ -291,11 +291,13 @@ class DynaWM:
         buf.log_std.copy_(log_std)
         buf.timeout_values.zero_()                       # only time-out entries are written below
         for t in range(T):
-            o, s, h = self._to(obs["obs"]), self._to(obs["privileged"]), self._to(obs["obs_history"])
+            o = self._to(obs["obs"])
             ag.obs_norm.update(o)
-            o_n, h_n = ag.obs_norm(o), ag.obs_norm(h)
-            s_n = None
-            if ag.priv_norm is not None:
+            o_n, s_n, h_n = ag.obs_norm(o), None, None
+            if ag.student_encoder is not None:           # rma has no use for the history
+                h_n = ag.obs_norm(self._to(obs["obs_history"]))
+            if ag.priv_norm is not None:                 # robust has no privileged input
+                s = self._to(obs["privileged"])
                 ag.priv_norm.update(s)
                 s_n = ag.priv_norm(s)
             mean = self._act_mean(o_n, s_n, h_n)
