@@ -115,7 +115,7 @@ algorithm:
   entropy_coef: 0.01          # entropy bonus on the PPO step (CTS)
   max_grad_norm: 1.0          # gradient-norm clip of every step
   num_epochs: 3               # Alg. 1 first inner loop: epochs of WM + PPO + value steps (CTS: 5; 3 keeps the
-                              # CPU update near the collection time, notes/bench_train.md)
+                              # CPU update near the collection time, README.md "Benchmarks")
   num_minibatches: 4          # minibatches per epoch (each holds 1/M of the teacher and 1/M of the student rows)
   lr_ppo: 1.0e-3              # α_ppo (Alg. 1): PPO and value steps
   desired_kl: 0.01            # adaptive α_ppo on the minibatch KL (CTS/rsl_rl); null = fixed α_ppo
@@ -128,7 +128,7 @@ algorithm:
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]
-  # actor/critic (profile `paper` below). The CPU default is smaller, chosen from notes/bench_train.md.
+  # actor/critic (profile `paper` below). The CPU default is smaller, chosen from README.md "Benchmarks".
   activation: relu            # encoders, actor, critic, predictor. CTS uses elu (profile `paper`); relu is
                               # 10% faster on CPU, where elu's exp is the largest non-matmul cost (bench_train.md)
   latent_dim: 32              # size of zᵗ, zˢ (CTS)

@@ -6,7 +6,7 @@ GAE (line 6), the epoch loop of world-model (eq. 5), PPO (eq. 2) and value (eq. 
 the student epochs with L_moment (eq. 9) + λ·L_mse (eq. 10) and the EMA of eq. 8 (lines 14-18).
 Naming: b_ = whole rollout buffer, mb_ = one minibatch; θᵗ teacher encoder, θˢ student encoder,
 θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
-Paper contradictions and the choices made are listed in notes/choices_train.md.
+Paper contradictions and the choices made are listed in README.md ("Choices ... (training)").
 """
 import copy
 import math
@@ -345,7 +345,7 @@ class DynaWM:
         """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps.
 
         The world-model step moves the policy too, through θᵗ: measured here, one epoch of L_pred steps at
-        α_wm = 1e-3 alone gave KL ≈ 0.007 (notes/choices_train.md), so with a fixed α_wm the schedule shrank
+        α_wm = 1e-3 alone gave KL ≈ 0.007 (README.md, training choices), so with a fixed α_wm the schedule shrank
         α_ppo to its floor and PPO stopped learning. So the θᵗ group of the 'wm' optimizer runs at
         min(α_wm, α_ppo): the world model never moves the teacher encoder faster than PPO may. ω keeps α_wm.
         """
@@ -461,7 +461,7 @@ class DynaWM:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Checkpoints (format: notes/contract.md)
+# Checkpoints (format: README.md, "Training")
 # ---------------------------------------------------------------------------------------------------------
 def to_saveable(x):
     """numpy arrays -> tensors and numpy scalars -> python, recursively (torch.load(weights_only=True) safe)."""

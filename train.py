@@ -8,7 +8,8 @@
 
 Every hyperparameter lives in config.yaml; `--set key=value` overrides any of them (unknown keys are errors).
 A run folder runs/<YYYYmmdd-HHMMSS>-<variant>/ holds config.yaml (resolved), metrics.csv, curves.png and
-checkpoints/ (last.pt, periodic ckpt_<it>.pt, and a slim policy.pt at the end).
+checkpoints/ (last.pt, periodic ckpt_<it>.pt, and a slim final.pt at the end; evaluate.py --export writes
+the deployable TorchScript policy.pt).
 """
 import argparse
 import csv
@@ -337,7 +338,7 @@ class Run:
                     ck = self.save(it, periodic=it % run["save_interval"] == 0)
                     plot_curves(self.metrics_path, os.path.join(self.dir, "curves.png"))
                     if it == total:
-                        dynawm.save_checkpoint(os.path.join(self.ckpt_dir, "policy.pt"), dynawm.slim_checkpoint(ck))
+                        dynawm.save_checkpoint(os.path.join(self.ckpt_dir, "final.pt"), dynawm.slim_checkpoint(ck))
                 if stop["requested"]:
                     print(f"interrupted: saved iteration {it} to {last}", file=sys.stderr)
                     return 0

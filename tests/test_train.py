@@ -60,7 +60,7 @@ def test_every_variant_trains_and_resumes(tmp_path):
                                "--run-dir", d) == 0, variant
         ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)
         assert ck["iteration"] == 3 and {"model", "optimizer", "rng", "env_state"} <= set(ck)
-        cfg, agent, _ = dynawm.load_checkpoint(os.path.join(d, "checkpoints", "policy.pt"))
+        cfg, agent, _ = dynawm.load_checkpoint(os.path.join(d, "checkpoints", "final.pt"))
         r = rows(d)
         assert [int(x["iteration"]) for x in r] == [1, 2, 3], variant
         assert all(x["loss_ppo_t"] != "" and x["loss_value"] != "" for x in r), variant
