@@ -38,7 +38,6 @@ SENSOR_NAMES = (["imu_gyro", "imu_acc", "imu_quat", "imu_vel"]
                 + [f"{j}_pos" for j in JOINT_NAMES] + [f"{j}_vel" for j in JOINT_NAMES]
                 + [f"{j}_tau" for j in JOINT_NAMES])
 TERRAIN_TYPES = ("flat", "slope", "stairs_up", "stairs_down", "discrete", "rough")
-GRAVITY = 9.81
 
 
 # ----------------------------------------------------------------------------------------------
@@ -126,7 +125,8 @@ def default_env_config() -> dict:
 class Terrain:
     """Height samples `heights[ix, iy]` at x = x0 + ix*hs, y = y0 + iy*hs (metres).
 
-    Per tile (level, type): `origins` (spawn point, x y z) and `labels` (step height, 0 off stairs).
+    Per tile (level, type): `origins` (spawn point, x y z) and `labels` (step height, 0 off stairs);
+    `types` names the columns (terrain types, or the lanes in stairs mode).
     """
 
     def __init__(self, cfg: dict, rng: np.random.Generator):
