@@ -9,6 +9,7 @@ Naming: b_ = whole rollout buffer, mb_ = one minibatch; θᵗ teacher encoder, �
 Paper contradictions and the choices made are listed in README.md ("Choices ... (training)").
 """
 import copy
+import hashlib
 import math
 import os
 import pickle
@@ -487,6 +488,13 @@ def from_saveable(x):
     return x
 
 
+def robot_sha1() -> str:
+    """SHA-1 of robot.xml, so that evaluate.py --compare can tell checkpoints of a changed robot apart."""
+    from env import ROBOT_XML
+    with open(ROBOT_XML, "rb") as f:
+        return hashlib.sha1(f.read()).hexdigest()
+
+
 def make_checkpoint(cfg: dict, agent: Agent, iteration: int, obs_layout, privileged_layout, num_actions: int,
                     trainer: DynaWM = None, rng: dict = None, env_state: dict = None) -> dict:
     """The checkpoint dict; without trainer/rng/env_state it is slim (networks, normalizers, config)."""
@@ -495,6 +503,7 @@ def make_checkpoint(cfg: dict, agent: Agent, iteration: int, obs_layout, privile
             "obs_layout": [[str(n), int(k)] for n, k in obs_layout],
             "privileged_layout": [[str(n), int(k)] for n, k in privileged_layout],
             "num_actions": int(num_actions),
+            "robot_sha1": robot_sha1(),
             "model": {name: {k: v.detach().cpu() for k, v in m.state_dict().items()}
                       for name, m in agent.networks().items()}}
     if trainer is not None:

@@ -812,7 +812,8 @@ def robot_signature(ckpt: dict) -> dict:
             "num_actions": int(ckpt["num_actions"]),
             "control": copy.deepcopy(env_cfg["control"]),
             "wheel_shape": env_cfg["sim"].get("wheel_shape"),
-            "sim_dt": env_cfg["sim"]["dt"], "decimation": env_cfg["sim"]["decimation"]}
+            "sim_dt": env_cfg["sim"]["dt"], "decimation": env_cfg["sim"]["decimation"],
+            "robot_sha1": ckpt.get("robot_sha1")}          # absent in checkpoints older than the field
 
 
 def check_same_robot(results_list: list) -> None:
@@ -820,6 +821,8 @@ def check_same_robot(results_list: list) -> None:
     ref = results_list[0]
     for other in results_list[1:]:
         for key in ref["robot"]:
+            if key == "robot_sha1" and None in (ref["robot"][key], other["robot"].get(key)):
+                continue                                 # an older checkpoint: nothing to compare
             if ref["robot"][key] != other["robot"].get(key):
                 raise EvalError(f"--compare needs checkpoints of the same robot: '{key}' differs between "
                                 f"{ref['checkpoint']} and {other['checkpoint']}")

@@ -252,3 +252,15 @@ def test_run_flat_counts_falls_and_tracking(trained_ckpt):
     res = ev.run_flat(Still(), "student", ckpt, cfg["env"], 6, seed=0)
     assert res["fell"] == pytest.approx(100.0)
     assert 0.0 < res["tracking_lin_vel"] < 1.0
+
+
+def test_compare_names_a_changed_robot_xml(trained_ckpt):
+    ckpt = torch.load(trained_ckpt, weights_only=True)
+    assert ckpt["robot_sha1"] == dynawm.robot_sha1()
+    sig = ev.robot_signature(ckpt)
+    changed = {**sig, "robot_sha1": "0" * 40}
+    older = {**sig, "robot_sha1": None}            # a checkpoint written before the field existed
+    mk = lambda robot, name: {"robot": robot, "checkpoint": name}  # noqa: E731
+    with pytest.raises(ev.EvalError, match="robot_sha1"):
+        ev.check_same_robot([mk(sig, "a"), mk(changed, "b")])
+    ev.check_same_robot([mk(sig, "a"), mk(older, "b")])
