@@ -417,6 +417,7 @@ class WheelLeggedEnv:
         gx = np.linspace(*scan["x"], scan["nx"])
         gy = np.linspace(*scan["y"], scan["ny"])
         self.scan_points = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+        self._scan_x, self._scan_y = self.scan_points.T.astype(np.float32)
         self.obs_layout = [("ang_vel", 3), ("projected_gravity", 3), ("commands", 2),
                            ("leg_joint_pos", 6), ("joint_vel", 8), ("last_actions", 8)]
         self.privileged_layout = [("proprio", self._size(self.obs_layout)), ("base_lin_vel", 3),
@@ -463,6 +464,13 @@ class WheelLeggedEnv:
         self.env_origins = np.zeros((N, 3))
         self._expected_time = np.zeros(N)
         self._down = np.tile([0.0, 0.0, -1.0], (N, 1))
+        # derived state, refreshed in place by _refresh_state
+        self.base_pos, self.base_lin_vel, self.base_ang_vel = np.zeros((N, 3)), np.zeros((N, 3)), np.zeros((N, 3))
+        self.base_quat, self.projected_gravity, self.base_lin_acc = np.zeros((N, 4)), np.zeros((N, 3)), np.zeros((N, 3))
+        self.joint_pos, self.joint_vel = np.zeros((N, 8)), np.zeros((N, 8))
+        self.wheel_forces, self.wheel_pos_b = np.zeros((N, 2, 3)), np.zeros((N, 2, 3))
+        self.wheel_contact = np.zeros((N, 2), bool)
+        self.terrain_label = np.zeros(N)
 
     @staticmethod
     def _size(layout):
@@ -576,25 +584,26 @@ class WheelLeggedEnv:
     # ------------------------------------------------------------------------------------------
     # State, observations
     # ------------------------------------------------------------------------------------------
-    def _refresh_state(self, ids=None):
-        """Derived per-robot quantities from the live arrays (all robots; ids only after a reset)."""
-        qpos, qvel = self._qpos, self._qvel
-        self.base_pos = qpos[:, 0:3].copy()
-        self.base_quat = qpos[:, 3:7].copy()
-        self.base_lin_vel = quat_rotate_inverse(self.base_quat, qvel[:, 0:3])
-        self.base_ang_vel = qvel[:, 3:6].copy()        # free joint: angular velocity is in the body frame
-        self.projected_gravity = quat_rotate_inverse(self.base_quat, self._down)
-        self.joint_pos = qpos[:, self.joint_qpos].copy()
-        self.joint_vel = qvel[:, self.joint_dof].copy()
-        self.base_lin_acc = (qvel[:, 0:3] - self.last_base_vel_w) / self.dt
-        self.wheel_forces = self._cfrc[:, self.wheel_bodies, 3:6]      # (N, 2, 3), world frame
-        self.wheel_contact = np.linalg.norm(self.wheel_forces, axis=2) > 1.0
+    def _refresh_state(self, ids=slice(None)):
+        """Derived per-robot quantities from the live arrays, for the robots `ids` (all by default)."""
+        qpos, qvel = self._qpos[ids], self._qvel[ids]
+        quat = qpos[:, 3:7]
+        self.base_pos[ids] = qpos[:, 0:3]
+        self.base_quat[ids] = quat
+        self.base_lin_vel[ids] = quat_rotate_inverse(quat, qvel[:, 0:3])
+        self.base_ang_vel[ids] = qvel[:, 3:6]          # free joint: angular velocity is in the body frame
+        self.projected_gravity[ids] = quat_rotate_inverse(quat, self._down[ids])
+        self.joint_pos[ids] = qpos[:, self.joint_qpos]
+        self.joint_vel[ids] = qvel[:, self.joint_dof]
+        self.base_lin_acc[ids] = (qvel[:, 0:3] - self.last_base_vel_w[ids]) / self.dt   # 0 after a reset
+        self.wheel_forces[ids] = self._cfrc[ids][:, self.wheel_bodies, 3:6]              # world frame
+        self.wheel_contact[ids] = np.linalg.norm(self.wheel_forces[ids], axis=2) > 1.0
         # xpos is from the start of the last substep, like cfrc_ext: take base and wheels from it alike
-        rel = self._xpos[:, self.wheel_bodies] - self._xpos[:, None, self.base_body]
-        self.wheel_pos_b = np.stack([quat_rotate_inverse(self.base_quat, rel[:, k]) for k in range(2)], 1)
-        self.terrain_label = self.terrain.labels[self.terrain_level, self.terrain_type]
-        if ids is not None and len(ids):   # no acceleration across a reset
-            self.base_lin_acc[ids] = 0.0
+        xpos = self._xpos[ids]
+        rel = xpos[:, self.wheel_bodies] - xpos[:, None, self.base_body]
+        for k in range(2):
+            self.wheel_pos_b[ids, k] = quat_rotate_inverse(quat, rel[:, k])
+        self.terrain_label[ids] = self.terrain.labels[self.terrain_level[ids], self.terrain_type[ids]]
 
     def _proprio(self, clean: bool) -> np.ndarray:
         sc = self.cfg["observation"]["scales"]
@@ -612,12 +621,12 @@ class WheelLeggedEnv:
 
     def _height_scan(self, ids=slice(None)) -> np.ndarray:
         """clip(base_z - h - nominal height, -1, 1) on the yaw-aligned grid around the robots ids."""
-        pos = self.base_pos[ids]
-        yaw = yaw_of(self.base_quat[ids])
+        pos = self.base_pos[ids].astype(np.float32)      # float32: 187 points per robot, half the cost
+        yaw = yaw_of(self.base_quat[ids]).astype(np.float32)
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        px, py = self.scan_points[:, 0], self.scan_points[:, 1]
+        px, py = self._scan_x, self._scan_y
         h = self.terrain.height_at(pos[:, :1] + c * px - s * py, pos[:, 1:2] + s * px + c * py)
-        return np.clip(pos[:, 2:3] - h - self.nominal_height, -1.0, 1.0)
+        return np.clip(pos[:, 2:3] - h - np.float32(self.nominal_height), -1.0, 1.0)
 
     def _privileged(self, proprio_clean, scan) -> np.ndarray:
         sc = self.cfg["observation"]["scales"]
@@ -860,21 +869,29 @@ def bench(num_envs: int, seconds: float, overrides=()) -> dict:
 
     Random actions topple a robot within about 0.5 s, and env.step then resets it; a fallen robot
     lying on the ground has several times the contacts of a standing one. So that both loops simulate
-    the same mix of standing and falling robots, the raw loop (a fixed PD law holding the default
-    pose, which cannot balance) restarts every robot from the home pose each 0.5 s, untimed.
+    the same mix of standing and falling robots, the raw loop (env.step's PD law on the same kind of
+    random targets, and nothing else) restarts every robot from the home pose each 0.5 s, untimed.
     """
     cfg = load_config(None, overrides)["env"]
     env = WheelLeggedEnv(cfg, num_envs, seed=0)
     env.reset()
     rng = np.random.default_rng(0)
+    actions = lambda: rng.uniform(-1, 1, (num_envs, 8)).astype(np.float32)  # noqa: E731
     home = np.repeat(env.model.keyframe("home").id, num_envs)
     start = env._qpos.copy()
 
+    ctl = env.cfg["control"]
+    scale = np.where(np.isin(np.arange(8), WHEEL), ctl["wheel_action_scale"], ctl["leg_action_scale"])
+
     def raw_step():
+        # the same PD law and random targets as env.step's, with nothing else around Batch.step
+        target = scale * actions()
+        q_target = np.where(np.isin(np.arange(8), WHEEL), 0.0, env.default_joint_pos + target)
+        qd_target = np.where(np.isin(np.arange(8), WHEEL), target, 0.0)
         for _ in range(env.decimation):
             q = env._qpos[:, env.joint_qpos]
             qd = env._qvel[:, env.joint_dof]
-            env._ctrl[:] = np.clip(env.kp0 * (env.default_joint_pos - q) - env.kd0 * qd,
+            env._ctrl[:] = np.clip(env.kp0 * (q_target - q) + env.kd0 * (qd_target - qd),
                                    -env.torque_limit, env.torque_limit)
             env.batch.step()
 
@@ -907,7 +924,6 @@ def bench(num_envs: int, seconds: float, overrides=()) -> dict:
         return out
 
     env._physics_step = timed_physics_step
-    actions = lambda: rng.uniform(-1, 1, (num_envs, 8)).astype(np.float32)  # noqa: E731
     t0 = time.perf_counter()
     env_sps = timed(lambda: env.step(actions()))
     physics_share = physics[0] / (time.perf_counter() - t0)
