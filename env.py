@@ -496,7 +496,7 @@ class WheelLeggedEnv:
     def step(self, actions: np.ndarray):
         """Apply actions (N, 8) for one policy step (decimation physics steps).
 
-        Returns (obs, reward, done, info); see the module contract in README.md.
+        Returns (obs, reward, done, info), described in README.md ("The environment", API).
         """
         cfg = self.cfg
         clip = cfg["control"]["clip_actions"]
@@ -512,8 +512,8 @@ class WheelLeggedEnv:
         for _ in range(self.decimation):
             q = self._qpos[:, self.joint_qpos]
             qd = self._qvel[:, self.joint_dof]
-            # PD every physics step: legs track positions, wheels velocities (kp = 0 on wheels)
-            tau = kp * (q_target - q) + kd * (qd_target - qd)       # kp is 0 on the wheels
+            # PD every physics step: legs track positions, wheels velocities (kp is 0 on the wheels)
+            tau = kp * (q_target - q) + kd * (qd_target - qd)
             self.torques = np.clip(tau, -self.torque_limit, self.torque_limit) * self.motor_strength[:, None]
             self._ctrl[:] = self.torques
             unstable |= self._physics_step(unstable)
