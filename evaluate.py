@@ -856,12 +856,13 @@ def write_json(path: str, obj) -> None:
         json.dump(_clean_nan(json.loads(json.dumps(obj, default=_json_default))), f, indent=1)
 
 
-def _fmt(ms: dict | None, digits: int) -> str:
+def _fmt(ms: dict | None, digits: int, spec: str = "f") -> str:
+    """mean ± std with `digits` decimals (spec "f") or significant digits in scientific notation ("e")."""
     if not ms or ms.get("mean") is None:
         return "–"
     if ms.get("std") is None:
-        return f"{ms['mean']:.{digits}f}"
-    return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
+        return f"{ms['mean']:.{digits}{spec}}"
+    return f"{ms['mean']:.{digits}{spec}} ± {ms['std']:.{digits}{spec}}"
 
 
 def _fmt_paper(pair, digits: int) -> str:
@@ -963,7 +964,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             re_ = _fmt_paper(ref["e_smooth"], 2) if ref else "–"
             riser = f"{100 * ln['riser']:.0f}" + (f" ± {100 * ln['riser_noise']:.1f}" if ln["riser_noise"] else "")
             out.append(f"| {name} | {r['method_label']} | {riser} | U({sc['friction'][0]}, {sc['friction'][1]}) | "
-                       f"{sc['command_vx_m_s']} | {_fmt(sc['success'], 1)} | {_fmt(sc['e_smooth'], 4)} | "
+                       f"{sc['command_vx_m_s']} | {_fmt(sc['success'], 1)} | {_fmt(sc['e_smooth'], 2, 'e')} | "
                        f"{_fmt(sc['e_acc'], 2)} | {_fmt(sc['e_engy'], 1)} | {rs} | {re_} |")
 
     out += ["", "## Motion quality per riser height (all treads; Fig. \"motion quality\")", "",
@@ -973,7 +974,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
         for h in risers:
             c = r["success"]["by_riser"][f"{h:.2f}"]
             out.append(f"| {r['method_label']} | {100 * h:.0f} | {_fmt(c['success'], 1)} | {_fmt(c['fell'], 1)} | "
-                       f"{_fmt(c['stalled'], 1)} | {_fmt(c['left_lane'], 1)} | {_fmt(c['e_smooth'], 4)} | "
+                       f"{_fmt(c['stalled'], 1)} | {_fmt(c['left_lane'], 1)} | {_fmt(c['e_smooth'], 2, 'e')} | "
                        f"{_fmt(c['e_acc'], 2)} | {_fmt(c['e_engy'], 1)} |")
     out.append("")
     return "\n".join(out)
