@@ -22,7 +22,11 @@ env:
   commands:
     resample_time_s: 10.0     # s between command resamples
     lin_vel_x: [-0.6, 0.8]    # m/s (Table IV v_xy; v_y is fixed at 0: a wheeled biped cannot strafe)
-    ang_vel_z: [-0.3, 0.3]    # rad/s (Table IV)
+    ang_vel_z: [-0.3, 0.3]    # rad/s (Table IV); in heading mode the clip of the heading controller
+    heading_command: true     # steer toward a sampled heading: ω_z = clip(heading_gain · heading error, ang_vel_z)
+                              # (legged_gym); false draws ω_z from ang_vel_z. README "Choices": curriculum
+    heading: [-3.14159, 3.14159]   # rad, world-frame target heading, drawn at every resample
+    heading_gain: 0.5         # 1/s, ω_z command per rad of heading error (legged_gym)
   init:
     xy_offset: 0.5            # m, spawn uniformly within +-this of the tile origin
     yaw: [-3.14159, 3.14159]  # rad, spawn heading
@@ -33,7 +37,8 @@ env:
     tile_size: 8.0            # m, one tile per (level, type) (legged_gym)
     border: 5.0               # m of flat ground around the grid
     num_levels: 10            # rows of difficulty
-    types: [flat, slope, stairs_up, stairs_down, discrete, rough]   # columns (§IV-A's five types; stairs up and down)
+    types: [flat, slope, stairs_up, stairs_up, stairs_down, discrete, rough]   # columns (§IV-A's five types;
+                              # stairs up and down); a type listed twice gets twice the robots: 2/7 climb stairs
     platform_size: 2.0        # m, flat spawn platform at each tile centre
     max_slope_deg: 30.0       # deg at the top level (§IV-A: slopes <= 30 deg)
     step_height: [0.05, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m)
@@ -96,7 +101,8 @@ env:
       leg_pos_bias: -0.8
       hip_rate: 0.1
   termination:
-    contact_bodies: [base, abad_L, thigh_L, shank_L, abad_R, thigh_R, shank_R]   # contact here ends the episode
+    contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank
+                              # touches the nosing on every climb of a riser above ~12 cm (README "Choices")
     contact_force: 1.0        # N
     max_tilt: 0.8             # |g_xy| of projected gravity (0.8 = 53 deg)
     max_qvel: 1000.0          # rad/s or m/s; above this the simulation counts as unstable

@@ -445,6 +445,7 @@ class WheelLeggedEnv:
         self.torques = np.zeros((N, 8))
         self.episode_step = np.zeros(N, np.int64)
         self.command_timer = np.zeros(N)
+        self.heading_cmd = np.zeros(N)   # rad, world-frame target heading (commands.heading_command)
         self.episode_sums = np.zeros((N, len(self.reward_terms)))
         self.commanded_distance = np.zeros(N)
         self.obs_history = np.zeros((N, self.history_len, self.num_obs), np.float32)
@@ -491,6 +492,7 @@ class WheelLeggedEnv:
         """Reset every robot; return the observation dict."""
         self._reset_robots(np.arange(self.num_envs))
         self._refresh_state()
+        self._update_heading_command()
         return self._observe(np.arange(self.num_envs), self._height_scan())
 
     def step(self, actions: np.ndarray):
@@ -559,6 +561,7 @@ class WheelLeggedEnv:
         resample = np.flatnonzero(self.command_timer >= self.cfg["commands"]["resample_time_s"])
         if len(resample):
             self._resample_commands(resample)
+        self._update_heading_command()
 
         self.last_last_actions = self.last_actions
         self.last_actions = self.actions.copy()
@@ -765,8 +768,26 @@ class WheelLeggedEnv:
     def _resample_commands(self, ids):
         c = self.cfg["commands"]
         self.commands[ids, 0] = self.rng.uniform(*c["lin_vel_x"], len(ids))
-        self.commands[ids, 1] = self.rng.uniform(*c["ang_vel_z"], len(ids))
+        if c["heading_command"]:
+            self.heading_cmd[ids] = self.rng.uniform(*c["heading"], len(ids))
+            self._update_heading_command(ids)
+        else:
+            self.commands[ids, 1] = self.rng.uniform(*c["ang_vel_z"], len(ids))
         self.command_timer[ids] = 0.0
+
+    def _update_heading_command(self, ids=slice(None)):
+        """Heading mode: ω_z^cmd = clip(gain · wrap(ψ_cmd − ψ), Table IV's ω_z range), every step.
+
+        With ω_z drawn directly, a robot told to turn drives circles of radius v/ω (1.7 m at 0.5 m/s,
+        0.3 rad/s) and never gets the 4 m from its tile centre that promotes it, so the terrain
+        curriculum stalled (levels 0-1 on every stairs tile after 290 iterations). Steering toward a
+        heading (legged_gym's heading command) turns, then drives straight.
+        """
+        c = self.cfg["commands"]
+        if not c["heading_command"]:
+            return
+        err = np.angle(np.exp(1j * (self.heading_cmd[ids] - yaw_of(self.base_quat[ids]))))
+        self.commands[ids, 1] = np.clip(c["heading_gain"] * err, *c["ang_vel_z"])
 
     def _reset_robots(self, ids):
         """Fresh state, randomization and command for the robots `ids`; the others are untouched."""
@@ -825,7 +846,7 @@ class WheelLeggedEnv:
         return self.terrain.lane_end_x[self.terrain_type]
 
     _STATE_ARRAYS = ("commands", "actions", "last_actions", "last_last_actions", "last_joint_vel",
-                     "last_base_vel_w", "torques", "episode_step", "command_timer", "episode_sums",
+                     "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
                      "env_origins", "_expected_time")

@@ -267,3 +267,26 @@ def test_stairs_boxes_match_the_height_map():
         assert top == pytest.approx(0.18 * (k + 1))
         assert T.height_at(np.array([x]), np.array([y]))[0] == pytest.approx(top, abs=1e-6)
         assert g.pos[0] - g.size[0] == pytest.approx(2.0 + 0.35 * k)     # the riser sits at its edge
+
+
+def test_heading_command_steers_with_clipped_gain():
+    e = make_env(3, overrides=FLAT)
+    e.reset()
+    yaw = E.yaw_of(e.base_quat)
+    # errors +1 rad, -0.2 rad, and -6 rad which wraps to 2*pi - 6 = +0.2832 rad
+    e.heading_cmd[:] = yaw + np.array([1.0, -0.2, -6.0])
+    e._update_heading_command()
+    gain, (lo, hi) = e.cfg["commands"]["heading_gain"], e.cfg["commands"]["ang_vel_z"]
+    assert (gain, lo, hi) == (0.5, -0.3, 0.3)
+    assert e.commands[:, 1] == pytest.approx([0.3, -0.1, 0.5 * (2 * math.pi - 6.0)], abs=1e-9)
+
+
+def test_curriculum_promotes_after_half_a_tile_and_demotes_short_runs():
+    e = make_env(4)
+    e.terrain_level[:] = 3
+    e.env_origins[:] = 0.0
+    e.base_pos[:, :2] = [[4.5, 0.0], [0.0, 1.0], [1.0, 0.0], [3.0, 3.0]]   # 4.5, 1, 1, 4.24 m from the centre
+    e.commanded_distance[:] = [20.0, 4.0, 1.0, 20.0]   # m the commands asked for
+    e._update_curriculum(np.arange(4))
+    # > 4 m (tile_size / 2): up; < half the commanded distance: down; else stay; 4.24 m: up
+    assert list(e.terrain_level) == [4, 2, 3, 4]
