@@ -569,6 +569,7 @@ class WheelLeggedEnv:
         self.last_base_vel_w = self._qvel[:, 0:3].copy()
         obs = self._observe(ids, scan)
         info["terrain_level"] = float(self.terrain_level.mean())
+        info["terrain_level_by_type"] = self.terrain_level_by_type()
         return obs, reward.astype(np.float32), done, info
 
     def _physics_step(self, failed: np.ndarray) -> np.ndarray:
@@ -738,6 +739,14 @@ class WheelLeggedEnv:
         top = level >= n_levels                     # cleared the top level: start again anywhere
         level[top] = self.rng.integers(0, n_levels, top.sum())
         self.terrain_level[ids] = np.maximum(level, 0)
+
+    def terrain_level_by_type(self) -> dict:
+        """Mean curriculum level of the robots on each terrain type (a type listed twice is pooled)."""
+        out = {}
+        for name in dict.fromkeys(self.terrain.types):
+            cols = [c for c, t in enumerate(self.terrain.types) if t == name]
+            out[name] = float(self.terrain_level[np.isin(self.terrain_type, cols)].mean())
+        return out
 
     def _randomize(self, ids):
         r = self.cfg["randomization"]

@@ -104,6 +104,7 @@ class EpisodeStats:
 
     def reset_iteration(self):
         self.ep_returns, self.ep_info, self.unstable, self.terrain_level = [], [], 0, float("nan")
+        self.level_by_type = {}
 
     def on_step(self, obs, reward, done, info):
         self.ret += reward
@@ -116,11 +117,14 @@ class EpisodeStats:
             self.ep_info.append(info["episode"])
         self.unstable += int(info["num_unstable"])
         self.terrain_level = float(info["terrain_level"])
+        self.level_by_type = info["terrain_level_by_type"]
 
     def row(self) -> dict:
         """Means over the episodes that ended in this iteration (blank when none ended)."""
         out = {"episodes": len(self.ep_returns), "num_unstable": self.unstable, "terrain_level": self.terrain_level,
                "ep_return": np.mean(self.ep_returns) if self.ep_returns else ""}
+        if len(self.level_by_type) > 1:     # curriculum: the level on each terrain type
+            out.update({f"terrain_level_{k}": v for k, v in self.level_by_type.items()})
         keys = {k for d in self.ep_info for k in d if k != "terrain_level"}
         for k in keys:
             out["ep_length_s" if k == "length_s" else k] = float(np.mean([d[k] for d in self.ep_info if k in d]))
@@ -170,7 +174,7 @@ def plot_curves(metrics_path: str, out_path: str) -> None:
 
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     panels = [("(a) prediction loss L_pred", ["loss_pred"]), ("(b) episode reward", ["ep_return"]),
-              ("(c) terrain level", ["terrain_level"]), ("(d) PC-correlation (height)",
+              ("(c) terrain level", ["terrain_level", "terrain_level_stairs_up"]), ("(d) PC-correlation (height)",
                                                           ["pc_corr_teacher", "pc_corr_student"])]
     for ax, (title, keys) in zip(axes, panels):
         for key in keys:

@@ -290,3 +290,16 @@ def test_curriculum_promotes_after_half_a_tile_and_demotes_short_runs():
     e._update_curriculum(np.arange(4))
     # > 4 m (tile_size / 2): up; < half the commanded distance: down; else stay; 4.24 m: up
     assert list(e.terrain_level) == [4, 2, 3, 4]
+
+
+def test_terrain_level_by_type_pools_repeated_columns():
+    e = make_env(14)
+    types = e.terrain.types
+    assert types.count("stairs_up") == 2
+    e.terrain_level[:] = np.arange(14)          # robot i is on column i % 7
+    by_type = e.terrain_level_by_type()
+    cols = [c for c, t in enumerate(types) if t == "stairs_up"]
+    expect = np.mean([i for i in range(14) if i % 7 in cols])
+    assert by_type["stairs_up"] == pytest.approx(expect)
+    assert by_type["flat"] == pytest.approx(np.mean([i for i in range(14) if i % 7 == types.index("flat")]))
+    assert list(by_type) == list(dict.fromkeys(types))
