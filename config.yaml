@@ -33,7 +33,7 @@ env:
     height_margin: 0.03       # m, spawn this far above the terrain
   terrain:
     mode: curriculum          # curriculum (training grid) | flat | stairs (evaluation lanes)
-    horizontal_scale: 0.05    # m between height samples (a riser becomes a ramp this wide)
+    horizontal_scale: 0.1     # m between height samples; a riser becomes a ramp this wide (legged_gym: 0.1). README "Choices"
     tile_size: 8.0            # m, one tile per (level, type) (legged_gym)
     border: 5.0               # m of flat ground around the grid
     num_levels: 10            # rows of difficulty
@@ -41,7 +41,7 @@ env:
                               # stairs up and down); a type listed twice gets twice the robots: 2/7 climb stairs
     platform_size: 2.0        # m, flat spawn platform at each tile centre
     max_slope_deg: 30.0       # deg at the top level (§IV-A: slopes <= 30 deg)
-    step_height: [0.05, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m)
+    step_height: [0.02, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m; README "Choices")
     step_tread: 0.30          # m (a multiple of horizontal_scale keeps treads exact)
     max_discrete_height: 0.16 # m at the top level (§IV-A: <= 0.16 m)
     discrete_num_blocks: 40   # blocks per tile

@@ -741,11 +741,12 @@ class WheelLeggedEnv:
         self.terrain_level[ids] = np.maximum(level, 0)
 
     def terrain_level_by_type(self) -> dict:
-        """Mean curriculum level of the robots on each terrain type (a type listed twice is pooled)."""
+        """Mean curriculum level of the robots on each occupied terrain type (a type listed twice is pooled)."""
         out = {}
         for name in dict.fromkeys(self.terrain.types):
-            cols = [c for c, t in enumerate(self.terrain.types) if t == name]
-            out[name] = float(self.terrain_level[np.isin(self.terrain_type, cols)].mean())
+            on = np.isin(self.terrain_type, [c for c, t in enumerate(self.terrain.types) if t == name])
+            if on.any():                       # fewer robots than columns leaves some types empty
+                out[name] = float(self.terrain_level[on].mean())
         return out
 
     def _randomize(self, ids):
