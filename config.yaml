@@ -50,7 +50,9 @@ env:
     curriculum: true          # move robots between levels by distance covered
     init_max_level: 4         # robots start on levels 0..this
     stairs:                   # mode: stairs (evaluation); robot i runs on lane i % len(lanes)
-      horizontal_scale: 0.01  # m, spacing of the height map for scans and labels; MuJoCo collides with boxes
+      horizontal_scale: 0.01  # m, spacing of the height map for scans and labels (and collision with heightfield)
+      geometry: boxes         # boxes: MuJoCo collides with exact box steps | heightfield: with the height map,
+                              # risers as ramps as in training (use horizontal_scale 0.1 for the training spacing)
       lane_width: 2.0         # m
       border: 2.0             # m
       run_up: 2.0             # m of flat ground before the first riser

@@ -213,6 +213,9 @@ class Terrain:
                 bad = sorted(set(lane) ^ keys)
                 raise ConfigError(f"env.terrain.stairs.lanes[{i}]: unknown or missing keys {bad}")
         hs = self.hs = cfg["horizontal_scale"]
+        self.geometry = cfg["geometry"]
+        if self.geometry not in ("boxes", "heightfield"):
+            raise ConfigError(f"env.terrain.stairs.geometry must be boxes or heightfield, got '{self.geometry}'")
         profiles = []
         for lane in lanes:
             x = cfg["run_up"]
@@ -271,13 +274,14 @@ class Terrain:
         return self._min4.ravel()[i * ny + j]
 
     def add_to_spec(self, spec: mujoco.MjSpec):
-        """Add the terrain to a robot spec: the height field, or for stairs lanes a ground plane and boxes.
+        """Add the terrain to a robot spec: the height field, or for stairs lanes a ground plane and boxes
+        (stairs.geometry: heightfield collides with the lanes' height map instead, as in training).
 
         The lanes' steps are boxes: their edges are exact at any tread, and a wheel's collision with a
         box is analytic, where the height field tests every prism under the wheel (at the 1-2 cm
         spacing exact treads need, 3-6x the cost of a whole physics step at 5 cm).
         """
-        if self.mode == "stairs":
+        if self.mode == "stairs" and self.geometry == "boxes":
             self._add_geom(spec, "ground", mujoco.mjtGeom.mjGEOM_PLANE, [0, 0, 0], [0, 0, 1])
             for k, (pos, half) in enumerate(self.boxes):
                 self._add_geom(spec, f"step{k}", mujoco.mjtGeom.mjGEOM_BOX, pos, half)

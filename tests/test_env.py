@@ -303,3 +303,24 @@ def test_terrain_level_by_type_pools_repeated_columns():
     assert by_type["stairs_up"] == pytest.approx(expect)
     assert by_type["flat"] == pytest.approx(np.mean([i for i in range(14) if i % 7 == types.index("flat")]))
     assert list(by_type) == list(dict.fromkeys(types))
+
+
+def test_stairs_heightfield_geometry_collides_with_the_height_map():
+    overrides = ("env.terrain.mode=stairs", "env.terrain.stairs.geometry=heightfield",
+                 "env.terrain.stairs.horizontal_scale=0.1")
+    e = make_env(1, overrides=overrides, lanes=[LANE])
+    types = {int(t) for t in e.model.geom_type}
+    assert int(mujoco.mjtGeom.mjGEOM_HFIELD) in types and int(mujoco.mjtGeom.mjGEOM_BOX) not in types - {
+        int(e.model.geom_type[e.model.geom("base").id])}
+    # drop the robot onto the middle of the third tread (0.48 m up): the wheels come to rest on it
+    e.reset()
+    x = e.stairs_start_x[0] + 2.5 * LANE["tread"]
+    assert e.terrain.height_at(np.array([x]), np.array([e.terrain.lane_y[0]]))[0] == pytest.approx(0.48)
+    e._qpos[0, 0] = x
+    e._qpos[0, 2] = 0.48 + e.nominal_height + 0.02
+    e.batch.forward()
+    for _ in range(10):
+        e.step(np.zeros((1, 8), np.float32))
+    assert e.base_pos[0, 2] == pytest.approx(0.48 + e.nominal_height, abs=0.03)
+    with pytest.raises(E.ConfigError, match="geometry"):
+        make_env(1, overrides=("env.terrain.mode=stairs", "env.terrain.stairs.geometry=mesh"), lanes=[LANE])
