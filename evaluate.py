@@ -733,24 +733,33 @@ def stairs_cell(runs: list, select) -> dict:
     return cell
 
 
-def grid_lanes() -> list:
-    """Lanes of the Table II grid, tread-major."""
-    return [_lane(t, r, PROTOCOL["num_steps"]) for t in PROTOCOL["treads_m"] for r in PROTOCOL["risers_m"]]
+def grid_lanes(risers=None) -> list:
+    """Lanes of the Table II grid, tread-major; `risers` (m) replaces the paper's risers."""
+    risers = PROTOCOL["risers_m"] if risers is None else risers
+    return [_lane(t, r, PROTOCOL["num_steps"]) for t in PROTOCOL["treads_m"] for r in risers]
+
+
+def grid_risers(results: dict) -> list:
+    """The risers (m) of a result's Table II grid (older results.json: the paper's)."""
+    return results["protocol"].get("risers_m", PROTOCOL["risers_m"])
 
 
 def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
-                        noise: bool = False, randomize: bool = False, overrides=(), max_time_s=None, log=print):
+                        noise: bool = False, randomize: bool = False, overrides=(), max_time_s=None, log=print,
+                        risers=None):
     """Run the whole protocol on one checkpoint. Returns (results dict, probe samples per run).
 
     `max_time_s` caps every episode (--quick: a smoke test of the pipeline, not the paper's protocol).
+    `risers` (m) replaces Table II's risers, e.g. lower ones for a policy still on the curriculum.
     """
+    risers = [float(h) for h in (PROTOCOL["risers_m"] if risers is None else risers)]
     cfg, agent, ckpt = load_agent(path)
     policy = choose_policy(agent, policy)
     paper = load_paper_results()
     variant = ckpt["variant"]
     cfg_env = cfg["env"]
     kw = dict(noise=noise, randomize=randomize, overrides=overrides, max_time_s=max_time_s)
-    lanes = grid_lanes()
+    lanes = grid_lanes(risers)
     grid_runs, t5_runs, probe_runs, flat_runs = [], {k: [] for k in PROTOCOL["table5"]}, [], []
     t_start = time.time()
     for r in range(runs):
@@ -772,7 +781,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         cell = stairs_cell(grid_runs, lambda run, i=i: run["lane"] == i)
         grid.append({"tread": ln["tread"], "riser": ln["riser"], **cell})
     by_riser = {f"{rz:.2f}": stairs_cell(grid_runs, lambda run, rz=rz: np.isin(
-        run["lane"], [i for i, ln in enumerate(lanes) if ln["riser"] == rz])) for rz in PROTOCOL["risers_m"]}
+        run["lane"], [i for i, ln in enumerate(lanes) if ln["riser"] == rz])) for rz in risers}
     table5 = {}
     for name, sc in PROTOCOL["table5"].items():
         table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["lane"].size, bool)),
@@ -788,7 +797,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         "iteration": int(ckpt.get("iteration", -1)),
         "policy": policy,
         "robot": robot_signature(ckpt),
-        "protocol": {**copy.deepcopy(PROTOCOL), "runs": runs, "agents_per_lane": agents, "seed": seed,
+        "protocol": {**copy.deepcopy(PROTOCOL), "risers_m": risers, "runs": runs, "agents_per_lane": agents, "seed": seed,
                      "noise": noise, "randomization": randomize, "overrides": list(overrides),
                      "max_time_s": max_time_s,
                      "probe_robots_per_run": int(probe_runs[0]["num_robots"]),
@@ -927,7 +936,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                        f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
                        f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
 
-    risers = PROTOCOL["risers_m"]
+    risers = _common_risers(results_list)
+    paper_risers = [h / 100 for h in paper.get("table2", {}).get("risers_cm", [])]
     out += ["", "## Table II: success rate (%) ↑", "",
             "| Method | Step width | " + " | ".join(f"{100 * h:.0f} cm" for h in risers) + " | "
             + " | ".join(f"Paper {100 * h:.0f}" for h in risers) + " |",
@@ -938,7 +948,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
         for tread in sorted(PROTOCOL["treads_m"], reverse=True):  # the paper lists 35, 32, 26 cm
             ours = [_fmt(cells[(tread, h)]["success"], 1) for h in risers]
             ref = _paper_row(paper, "table2", "success", pk, f"{100 * tread:.0f}") if pk else None
-            refs = [_fmt_paper(v, 1) for v in ref] if ref else ["–"] * len(risers)
+            refs = [_fmt_paper(_at_riser(ref, paper_risers, h), 1) for h in risers]
             out.append(f"| {r['method_label']} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
                        + " | ".join(refs) + " |")
 
@@ -1021,11 +1031,29 @@ def _errorbar(ax, xs, cells, key, label, scale=1.0):
     ax.errorbar(xs, m, yerr=s, marker="o", capsize=3, label=label)
 
 
+def _common_risers(results_list: list) -> list:
+    """The grid risers shared by every result; different grids cannot share one table."""
+    risers = grid_risers(results_list[0])
+    for r in results_list[1:]:
+        if len(grid_risers(r)) != len(risers) or not np.allclose(grid_risers(r), risers):
+            raise EvalError(f"results have different Table II risers: {risers} and {grid_risers(r)} "
+                            f"({r['checkpoint']}); evaluate them with the same --risers")
+    return risers
+
+
+def _at_riser(ref, paper_risers: list, h: float):
+    """The paper's value at riser h (None where the paper has no such riser or no row)."""
+    if not ref:
+        return None
+    hits = [i for i, ph in enumerate(paper_risers) if abs(ph - h) < 1e-6]
+    return ref[hits[0]] if hits else None
+
+
 def plot_success(results_list: list, path: str) -> None:
     """Success rate against riser height: one line per tread (single method) or per method."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    risers = PROTOCOL["risers_m"]
+    risers = _common_risers(results_list)
     xs = [100 * h for h in risers]
     if len(results_list) == 1:
         r = results_list[0]
@@ -1050,7 +1078,7 @@ def plot_motion(results_list: list, path: str) -> None:
     """E_smooth, E_acc, E_engy against riser height, one line per method."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    risers = PROTOCOL["risers_m"]
+    risers = _common_risers(results_list)
     xs = [100 * h for h in risers]
     for ax, key, ylabel in ((axes[0], "e_smooth", "E_smooth (rad² per step)"), (axes[1], "e_acc", "E_acc (m/s²)"),
                             (axes[2], "e_engy", "E_engy (W)")):
@@ -1411,10 +1439,21 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
     if path.endswith(".json"):
         return _read_results(path)
     res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
-                                      a.max_time_s, log)
+                                      a.max_time_s, log, risers=a.risers)
     files = write_outputs(out_dir, res, probes, a.save_latents)
     log(f"wrote {out_dir}/: " + ", ".join(files))
     return res
+
+
+def _riser_list(text: str) -> list:
+    """argparse type of --risers: comma-separated positive heights in metres."""
+    try:
+        risers = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--risers takes comma-separated metres, e.g. 0.04,0.08, got '{text}'")
+    if not risers or min(risers) <= 0 or max(risers) > 0.4:
+        raise argparse.ArgumentTypeError(f"--risers: heights must lie in (0, 0.4] m, got '{text}'")
+    return risers
 
 
 def main(argv=None) -> int:
@@ -1432,6 +1471,8 @@ def main(argv=None) -> int:
     p.add_argument("--policy", choices=("student", "teacher"),
                    help="default: student (deployed, §IV-D); rma has only the teacher")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--risers", type=_riser_list, metavar="M,M,...",
+                   help="Table II risers in metres instead of the paper's 0.12,0.16,0.18,0.20 (e.g. lower ones)")
     p.add_argument("--noise", action="store_true", help="observation noise on (default off)")
     p.add_argument("--randomize", action="store_true", help="domain randomization on (default off)")
     p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",

@@ -264,3 +264,27 @@ def test_compare_names_a_changed_robot_xml(trained_ckpt):
     with pytest.raises(ev.EvalError, match="robot_sha1"):
         ev.check_same_robot([mk(sig, "a"), mk(changed, "b")])
     ev.check_same_robot([mk(sig, "a"), mk(older, "b")])
+
+
+def test_custom_risers_align_the_paper_columns(quick_out):
+    res = json.loads((quick_out / "results.json").read_text())
+    # relabel the quick grid as risers {0.04, 0.12}: 0.04 m takes the 0.16 m cells, 0.12 m stays
+    grid = [c for c in res["success"]["grid"] if c["riser"] in (0.12, 0.16)]
+    for c in grid:
+        c["riser"] = 0.04 if c["riser"] == 0.16 else 0.12
+    res["success"]["grid"] = grid
+    res["success"]["by_riser"] = {"0.04": res["success"]["by_riser"]["0.16"], "0.12": res["success"]["by_riser"]["0.12"]}
+    res["protocol"]["risers_m"] = [0.04, 0.12]
+    md = ev.tables_markdown([res], ev.load_paper_results())
+    row = next(ln for ln in md.splitlines() if ln.startswith("| Ours | 35 cm |"))
+    cols = [c.strip() for c in row.strip("|").split("|")]
+    assert len(cols) == 2 + 2 + 2        # method, width, two risers of ours, two paper columns
+    assert cols[4:] == ["–", "98.0 ± 1.4"]   # no paper number at 4 cm; the paper's 35 cm x 12 cm cell
+    other = json.loads((quick_out / "results.json").read_text())
+    with pytest.raises(ev.EvalError, match="different Table II risers"):
+        ev.tables_markdown([res, other], ev.load_paper_results())
+
+
+def test_bad_risers_fail_with_one_line(trained_ckpt, tmp_path):
+    r = _run(["evaluate.py", trained_ckpt, "--quick", "--risers", "0.04,abc", "--out", str(tmp_path / "o")])
+    assert r.returncode == 2 and "--risers" in r.stderr and "Traceback" not in r.stderr
