@@ -372,7 +372,7 @@ PROTOCOL = {
     "treads_m": [0.26, 0.32, 0.35],
     "risers_m": [0.12, 0.16, 0.18, 0.20],
     "num_steps": 10,                 # ascending steps per flight (at least 10)
-    "command_vx_m_s": 0.5,           # fixed forward command, yaw rate 0 (inside Table IV's range)
+    "command_vx_m_s": 0.5,           # fixed forward command, heading held at +x (yaw rate 0 without heading mode)
     "goal_past_top_m": 0.5,          # success line: this far onto the top landing
     "time_factor": 2.0,              # time limit = factor x (start-to-goal distance / command)
     "motion_window_before_m": 0.5,   # motion metrics count from this far before the first riser
@@ -467,7 +467,7 @@ def stairs_scene() -> dict:
 def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: float, friction=None,
                   noise: bool = False, randomize: bool = False, overrides=(), start_x=None) -> dict:
     """The checkpoint's env config turned into an evaluation scene: stairs lanes, fixed forward
-    command, no curriculum; noise and randomization off unless asked; `friction` = [lo, hi] draws
+    command (and heading +x where the checkpoint trained on heading commands), no curriculum; noise and randomization off unless asked; `friction` = [lo, hi] draws
     only friction (the other randomized parameters held at their nominal values); `start_x`
     moves the spawn point along the run-up."""
     import env as envmod
@@ -479,7 +479,12 @@ def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: floa
     if start_x is not None:
         c["terrain"]["stairs"]["start_x"] = float(start_x)
     c["commands"]["lin_vel_x"] = [float(command_vx)] * 2
-    c["commands"]["ang_vel_z"] = [0.0, 0.0]
+    if c["commands"].get("heading_command"):
+        # trained on heading commands: hold heading +x (the lanes' direction) with the training
+        # heading controller, as a driver would; ω_z = 0 open loop lets yaw drift off the lane
+        c["commands"]["heading"] = [0.0, 0.0]
+    else:
+        c["commands"]["ang_vel_z"] = [0.0, 0.0]
     c["episode_length_s"] = float(episode_s)
     c["observation"]["noise"]["enabled"] = bool(noise)
     r = c["randomization"]
@@ -581,6 +586,7 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
     c = copy.deepcopy(cfg_env)
     c["terrain"]["mode"] = "flat"
     c["terrain"]["curriculum"] = False
+    c["terrain"]["stairs"] = stairs_scene()   # unused on flat ground; current keys, so --set env.terrain.stairs.* applies
     c["episode_length_s"] = float(min(PROTOCOL["flat"]["episode_s"], max_time_s or np.inf))
     c["observation"]["noise"]["enabled"] = bool(noise)
     c["randomization"]["enabled"] = bool(randomize)

@@ -288,3 +288,21 @@ def test_custom_risers_align_the_paper_columns(quick_out):
 def test_bad_risers_fail_with_one_line(trained_ckpt, tmp_path):
     r = _run(["evaluate.py", trained_ckpt, "--quick", "--risers", "0.04,abc", "--out", str(tmp_path / "o")])
     assert r.returncode == 2 and "--risers" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_scene_holds_heading_where_training_used_heading_commands():
+    import env as E
+    cfg = E.load_config()["env"]
+    c = ev.scene_env_cfg(cfg, [ev._lane(0.3, 0.12, 10)], 0.5, 30.0)
+    assert c["commands"]["heading"] == [0.0, 0.0] and c["commands"]["ang_vel_z"] == cfg["commands"]["ang_vel_z"]
+    e = E.WheelLeggedEnv(c, 2, seed=0)
+    e.reset()
+    e._qpos[:, 3:7] = [np.cos(0.1), 0.0, 0.0, np.sin(0.1)]    # yaw 0.2 rad to the left of the lane
+    e.batch.forward()
+    e._refresh_state()
+    e._update_heading_command()
+    assert e.commands[:, 1] == pytest.approx([-0.1, -0.1], abs=1e-6)   # 0.5/s x (0 - 0.2 rad)
+    assert e.commands[:, 0] == pytest.approx([0.5, 0.5])
+    cfg["commands"]["heading_command"] = False
+    c = ev.scene_env_cfg(cfg, [ev._lane(0.3, 0.12, 10)], 0.5, 30.0)
+    assert c["commands"]["ang_vel_z"] == [0.0, 0.0]
