@@ -53,6 +53,9 @@ def parse_args(argv):
     p.add_argument("--run-dir", help="run folder (default: runs/<YYYYmmdd-HHMMSS>-<variant>)")
     p.add_argument("--resume", metavar="CKPT", help="continue from a full checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still go to metrics.csv)")
+    p.add_argument("--plot", nargs="+", metavar="RUN_DIR",
+                   help="only plot: overlay the training curves of these run folders into --out (no training)")
+    p.add_argument("--out", default="curves_compare.png", help="figure written by --plot (default: curves_compare.png)")
     return p.parse_args(argv)
 
 
@@ -156,37 +159,47 @@ def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
     return out
 
 
-def plot_curves(metrics_path: str, out_path: str) -> None:
-    """curves.png as the paper's training-curves figure: prediction loss, episode reward, terrain level,
-    PC-correlation (teacher/student)."""
+def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
+    """curves.png as the paper's training-curves figure: prediction loss, episode reward, terrain level
+    (mean, and dashed the stairs-up tiles'), PC-correlation (teacher solid, student dashed).
+
+    `metrics_paths`: one metrics.csv, or several runs to overlay (one colour each, named by `labels`).
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    with open(metrics_path) as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    paths = [metrics_paths] if isinstance(metrics_paths, str) else list(metrics_paths)
+    labels = labels or [os.path.basename(os.path.dirname(os.path.abspath(p))) for p in paths]
+    runs = []
+    for p in paths:
+        with open(p) as f:
+            runs.append(list(csv.DictReader(f)))
+    if not any(runs):
         return
 
-    def series(key):
+    def series(rows, key):
         pts = [(int(r["iteration"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
         pts = [p for p in pts if np.isfinite(p[1])]      # PC-corr is nan where every label is equal (flat)
         return [p[0] for p in pts], [p[1] for p in pts]
 
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    panels = [("(a) prediction loss L_pred", ["loss_pred"]), ("(b) episode reward", ["ep_return"]),
-              ("(c) terrain level", ["terrain_level", "terrain_level_stairs_up"]), ("(d) PC-correlation (height)",
-                                                          ["pc_corr_teacher", "pc_corr_student"])]
+    panels = [("(a) prediction loss L_pred", [("loss_pred", "-")]), ("(b) episode reward", [("ep_return", "-")]),
+              ("(c) terrain level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
+              ("(d) PC-correlation (height)", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")])]
     for ax, (title, keys) in zip(axes, panels):
-        for key in keys:
-            x, y = series(key)
-            if x:
-                ax.plot(x, y, label=key, marker="." if len(x) < 30 else None)
+        for k, (rows, label) in enumerate(zip(runs, labels)):
+            for key, style in keys:
+                x, y = series(rows, key)
+                if x:
+                    name = key if len(runs) == 1 else f"{label}: {key}"
+                    ax.plot(x, y, style, color=f"C{k}" if len(runs) > 1 else None, label=name,
+                            marker="." if len(x) < 30 else None)
         ax.set_title(title)
         ax.set_xlabel("iteration")
-        if keys == ["loss_pred"] and ax.lines:
+        if keys[0][0] == "loss_pred" and ax.lines:
             ax.set_yscale("log")
-        if len(keys) > 1 and ax.lines:
-            ax.legend()
+        if (len(keys) > 1 or len(runs) > 1) and ax.lines:
+            ax.legend(fontsize=7)
         if not ax.lines:
             ax.text(0.5, 0.5, "no data yet", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
@@ -360,6 +373,15 @@ class Run:
 def main(argv=None) -> int:
     """CLI entry point. Bad input (config key, checkpoint, flag combination) ends with one line, no traceback."""
     args = parse_args(argv)
+    if args.plot:
+        missing = [d for d in args.plot if not os.path.isfile(os.path.join(d, "metrics.csv"))]
+        if missing:
+            print(f"error: no metrics.csv in {', '.join(missing)}", file=sys.stderr)
+            return 2
+        plot_curves([os.path.join(d, "metrics.csv") for d in args.plot], args.out,
+                    [os.path.basename(os.path.normpath(d)) for d in args.plot])
+        print(f"wrote {args.out}")
+        return 0
     try:
         run = Run(args)
     except (ConfigError, ValueError, FileNotFoundError) as e:

@@ -167,3 +167,20 @@ def test_paper_profile_and_flags_resolve():
     assert dynawm.variant_name(cts) == "cts"
     with pytest.raises(train.ConfigError, match="unknown profile"):
         train.resolve_config(train.parse_args(["--profile", "nope"]))
+
+
+def test_plot_overlays_runs_and_names_a_missing_one(tmp_path, capsys):
+    cols = ["iteration", "ep_return", "terrain_level", "terrain_level_stairs_up", "loss_pred", "pc_corr_teacher"]
+    for name, offset in (("a", 0.0), ("b", 1.0)):
+        d = tmp_path / name
+        d.mkdir()
+        with open(d / "metrics.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            for it in range(1, 6):
+                w.writerow([it, it + offset, 0.5 * it, 0.2 * it, 1.0 / it, ""])   # PC-corr not logged yet
+    out = tmp_path / "cmp.png"
+    assert train.main(["--plot", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    assert out.stat().st_size > 10_000
+    assert train.main(["--plot", str(tmp_path / "a"), str(tmp_path / "nope")]) == 2
+    assert "no metrics.csv in" in capsys.readouterr().err
