@@ -273,7 +273,7 @@ class Run:
         self.trainer = dynawm.DynaWM(self.agent, cfg, env.num_envs, device)
         self.variant, self.device = dynawm.variant_name(cfg), device
         self.stats = EpisodeStats(env.num_envs)
-        self.start = 0
+        self.start, self.wall_offset, self.t_start = 0, 0.0, time.time()
         if ckpt is not None:
             dynawm.check_layouts(ckpt, env)
             dynawm.load_networks(self.agent, ckpt)
@@ -284,6 +284,7 @@ class Run:
             self.stats.ret[:] = env_state["episode_return"]
             set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
+            self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
             self.obs = env.get_observations()
         else:
             self.obs = env.reset()
@@ -296,11 +297,16 @@ class Run:
         fields = [*BASE_COLUMNS, *(f"rew_{t}" for t in env.reward_terms), "pc_corr_teacher", "pc_corr_student"]
         self.log = MetricsLog(self.metrics_path, fields, self.start)
 
+    def wall_s(self) -> float:
+        """Training wall time in s, summed over this run's sessions (resumes included)."""
+        return round(self.wall_offset + time.time() - self.t_start, 2)
+
     def save(self, iteration: int, periodic: bool) -> dict:
         """Full checkpoint to checkpoints/last.pt (and ckpt_<it>.pt when periodic), atomically."""
         ck = dynawm.make_checkpoint(self.cfg, self.agent, iteration, self.env.obs_layout, self.env.privileged_layout,
                                     self.env.num_actions, trainer=self.trainer, rng=rng_state(),
                                     env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
+        ck["wall_s"] = self.wall_s()
         last = os.path.join(self.ckpt_dir, "last.pt")
         dynawm.save_checkpoint(last, ck)
         if periodic:
@@ -322,7 +328,7 @@ class Run:
 
         # SIGTERM (a scheduler's or `timeout`'s stop) is treated like a first Ctrl-C
         old_handlers = {sig: signal.signal(sig, on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
-        total, bar, buf, t_start = run["iterations"], None, None, time.time()
+        total, bar, buf, self.t_start = run["iterations"], None, None, time.time()
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=total, initial=self.start, desc=self.variant, unit="it", dynamic_ncols=True)
@@ -341,7 +347,7 @@ class Run:
                     return 1
                 t2 = time.perf_counter()
                 steps = env.num_envs * cfg["algorithm"]["num_steps"]
-                row = {"iteration": it, "total_steps": it * steps, "wall_s": round(time.time() - t_start, 2),
+                row = {"iteration": it, "total_steps": it * steps, "wall_s": self.wall_s(),
                        "collect_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
                        "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(), **losses}
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:

@@ -98,6 +98,10 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert torch.equal(ca["rng"]["torch"], cb["rng"]["torch"])
     ra, rb = rows(a), rows(b)
     assert len(ra) == len(rb) == 4
+    # wall time continues across the resume: the checkpoint keeps it and metrics.csv counts on
+    half_ckpt = torch.load(os.path.join(b, "checkpoints", "ckpt_000002.pt"), weights_only=True)
+    assert half_ckpt["wall_s"] == pytest.approx(float(rb[1]["wall_s"]), abs=1.0)
+    assert float(rb[1]["wall_s"]) < float(rb[2]["wall_s"]) < float(rb[3]["wall_s"]) <= cb["wall_s"] + 1e-6
     for x, y in zip(ra, rb):
         assert {k: v for k, v in x.items() if k not in TIMING} == {k: v for k, v in y.items() if k not in TIMING}
 
