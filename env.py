@@ -573,7 +573,6 @@ class WheelLeggedEnv:
         self.last_base_vel_w = self._qvel[:, 0:3].copy()
         obs = self._observe(ids, scan)
         info["terrain_level"] = float(self.terrain_level.mean())
-        info["terrain_level_by_type"] = self.terrain_level_by_type()
         return obs, reward.astype(np.float32), done, info
 
     def _physics_step(self, failed: np.ndarray) -> np.ndarray:
@@ -782,14 +781,13 @@ class WheelLeggedEnv:
     def _resample_commands(self, ids):
         c = self.cfg["commands"]
         self.commands[ids, 0] = self.rng.uniform(*c["lin_vel_x"], len(ids))
-        if c["heading_command"]:
+        if c["heading_command"]:   # ω_z follows in _update_heading_command, once the new yaw is known
             self.heading_cmd[ids] = self.rng.uniform(*c["heading"], len(ids))
-            self._update_heading_command(ids)
         else:
             self.commands[ids, 1] = self.rng.uniform(*c["ang_vel_z"], len(ids))
         self.command_timer[ids] = 0.0
 
-    def _update_heading_command(self, ids=slice(None)):
+    def _update_heading_command(self):
         """Heading mode: ω_z^cmd = clip(gain · wrap(ψ_cmd − ψ), Table IV's ω_z range), every step.
 
         With ω_z drawn directly, a robot told to turn drives circles of radius v/ω (1.7 m at 0.5 m/s,
@@ -800,8 +798,8 @@ class WheelLeggedEnv:
         c = self.cfg["commands"]
         if not c["heading_command"]:
             return
-        err = np.angle(np.exp(1j * (self.heading_cmd[ids] - yaw_of(self.base_quat[ids]))))
-        self.commands[ids, 1] = np.clip(c["heading_gain"] * err, *c["ang_vel_z"])
+        err = np.angle(np.exp(1j * (self.heading_cmd - yaw_of(self.base_quat))))
+        self.commands[:, 1] = np.clip(c["heading_gain"] * err, *c["ang_vel_z"])
 
     def _reset_robots(self, ids):
         """Fresh state, randomization and command for the robots `ids`; the others are untouched."""

@@ -464,13 +464,23 @@ def stairs_scene() -> dict:
     return copy.deepcopy(envmod.default_env_config()["terrain"]["stairs"])
 
 
+def _with_overrides(c: dict, overrides) -> dict:
+    """An env config with `--set env.KEY=VALUE` overrides applied; a bad key is an EvalError."""
+    import env as envmod
+    if not overrides:
+        return c
+    try:
+        return envmod.apply_overrides({"env": c}, list(overrides))["env"]
+    except envmod.ConfigError as e:
+        raise EvalError(str(e)) from None
+
+
 def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: float, friction=None,
                   noise: bool = False, randomize: bool = False, overrides=(), start_x=None) -> dict:
     """The checkpoint's env config turned into an evaluation scene: stairs lanes, fixed forward
-    command (and heading +x where the checkpoint trained on heading commands), no curriculum; noise and randomization off unless asked; `friction` = [lo, hi] draws
-    only friction (the other randomized parameters held at their nominal values); `start_x`
+    command (and heading +x where the checkpoint trained on heading commands), no curriculum;
+    noise and randomization off unless asked; `friction` = [lo, hi] draws only friction (the other randomized parameters held at their nominal values); `start_x`
     moves the spawn point along the run-up."""
-    import env as envmod
     c = copy.deepcopy(cfg_env)
     c["terrain"]["mode"] = "stairs"
     c["terrain"]["curriculum"] = False
@@ -502,11 +512,7 @@ def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: floa
                     r[key] = [_NEUTRAL_RANGES[key]] * 2
                 else:  # a new randomized parameter: refuse to guess its nominal value
                     raise EvalError(f"evaluate.py does not know the nominal value of env.randomization.{key}")
-    if overrides:
-        try:
-            c = envmod.apply_overrides({"env": c}, list(overrides))["env"]
-        except envmod.ConfigError as e:
-            raise EvalError(str(e)) from None
+    c = _with_overrides(c, overrides)
     return c
 
 
@@ -582,7 +588,6 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
     kernels: 1 is perfect tracking, so these are fractions of their maximum) and the percentage of
     robots whose episode ended in a termination rather than the time limit.
     """
-    import env as envmod
     c = copy.deepcopy(cfg_env)
     c["terrain"]["mode"] = "flat"
     c["terrain"]["curriculum"] = False
@@ -590,11 +595,7 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
     c["episode_length_s"] = float(min(PROTOCOL["flat"]["episode_s"], max_time_s or np.inf))
     c["observation"]["noise"]["enabled"] = bool(noise)
     c["randomization"]["enabled"] = bool(randomize)
-    if overrides:
-        try:
-            c = envmod.apply_overrides({"env": c}, list(overrides))["env"]
-        except envmod.ConfigError as e:
-            raise EvalError(str(e)) from None
+    c = _with_overrides(c, overrides)
     env = make_env(c, num_agents, seed, ckpt)
     act = make_actor(agent, policy)
     obs = env.reset()
@@ -739,9 +740,8 @@ def stairs_cell(runs: list, select) -> dict:
     return cell
 
 
-def grid_lanes(risers=None) -> list:
-    """Lanes of the Table II grid, tread-major; `risers` (m) replaces the paper's risers."""
-    risers = PROTOCOL["risers_m"] if risers is None else risers
+def grid_lanes(risers: list) -> list:
+    """Lanes of the Table II grid at these risers (m), tread-major."""
     return [_lane(t, r, PROTOCOL["num_steps"]) for t in PROTOCOL["treads_m"] for r in risers]
 
 

@@ -107,7 +107,6 @@ class EpisodeStats:
 
     def reset_iteration(self):
         self.ep_returns, self.ep_info, self.unstable, self.terrain_level = [], [], 0, float("nan")
-        self.level_by_type = {}
 
     def on_step(self, obs, reward, done, info):
         self.ret += reward
@@ -120,14 +119,14 @@ class EpisodeStats:
             self.ep_info.append(info["episode"])
         self.unstable += int(info["num_unstable"])
         self.terrain_level = float(info["terrain_level"])
-        self.level_by_type = info["terrain_level_by_type"]
 
-    def row(self) -> dict:
-        """Means over the episodes that ended in this iteration (blank when none ended)."""
+    def row(self, level_by_type: dict) -> dict:
+        """Means over the episodes that ended in this iteration (blank when none ended); `level_by_type`
+        is the env's terrain_level_by_type() at the iteration's end."""
         out = {"episodes": len(self.ep_returns), "num_unstable": self.unstable, "terrain_level": self.terrain_level,
                "ep_return": np.mean(self.ep_returns) if self.ep_returns else ""}
-        if len(self.level_by_type) > 1:     # curriculum: the level on each terrain type
-            out.update({f"terrain_level_{k}": v for k, v in self.level_by_type.items()})
+        if len(level_by_type) > 1:     # curriculum: the level on each terrain type
+            out.update({f"terrain_level_{k}": v for k, v in level_by_type.items()})
         keys = {k for d in self.ep_info for k in d if k != "terrain_level"}
         for k in keys:
             out["ep_length_s" if k == "length_s" else k] = float(np.mean([d[k] for d in self.ep_info if k in d]))
@@ -349,7 +348,7 @@ class Run:
                 steps = env.num_envs * cfg["algorithm"]["num_steps"]
                 row = {"iteration": it, "total_steps": it * steps, "wall_s": self.wall_s(),
                        "collect_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
-                       "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(), **losses}
+                       "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(env.terrain_level_by_type()), **losses}
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
                 self.log.write(row)
