@@ -114,6 +114,43 @@ def load_config(path: str | None = DEFAULT_CONFIG, overrides=()) -> dict:
     return cfg
 
 
+# Keys added after checkpoints were first written, with the value that reproduces what the code did before the
+# key existed; a checkpoint's config lacking one of these is filled in (upgrade_config), any other gap is an error.
+LEGACY_VALUES = {
+    "env.commands.heading_command": False,    # ω_z was drawn from ang_vel_z directly
+    "env.commands.heading": [-3.14159, 3.14159],   # unused when heading_command is false
+    "env.commands.heading_gain": 0.5,         # unused when heading_command is false
+    "env.terrain.stairs.geometry": "boxes",   # evaluation lanes were always boxes
+    "env.terrain.stairs_geometry": "heightfield",   # training stairs tiles were height-field ramps
+}
+
+
+def upgrade_config(cfg: dict) -> tuple:
+    """(config with LEGACY_VALUES filled in where missing, the dotted keys filled); ConfigError for any other
+    key of config.yaml that the config lacks (a config from an incompatible version)."""
+    cfg = copy.deepcopy(cfg)
+    filled = []
+    for key, value in LEGACY_VALUES.items():
+        *path, leaf = key.split(".")
+        node = cfg
+        for part in path:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf not in node:
+            node[leaf] = copy.deepcopy(value)
+            filled.append(key)
+
+    def missing(ref, have, prefix):
+        for k, v in ref.items():
+            if k not in have:
+                yield prefix + k
+            elif isinstance(v, dict) and isinstance(have[k], dict) and k != "profiles":
+                yield from missing(v, have[k], f"{prefix}{k}.")
+    gaps = list(missing(load_config(None), cfg, ""))
+    if gaps:
+        raise ConfigError(f"config lacks keys {gaps}: written by an incompatible version of this code")
+    return cfg, filled
+
+
 def default_env_config() -> dict:
     """The `env` section of the repository's config.yaml."""
     return load_config(None)["env"]
@@ -132,6 +169,8 @@ class Terrain:
     def __init__(self, cfg: dict, rng: np.random.Generator):
         self.mode = cfg["mode"]
         self._min4 = None
+        self.boxes = []                # (centre xyz, half sizes xyz) of solid boxes MuJoCo collides with
+        self.collision_heights = None  # the height field MuJoCo collides with, where it differs from `heights`
         if self.mode == "stairs":
             self._build_stairs(cfg["stairs"], rng)
         elif self.mode in ("curriculum", "flat"):
@@ -156,6 +195,9 @@ class Terrain:
         self.x0 = self.y0 = -nb * hs
         self.origins = np.zeros((levels, len(types), 3))
         self.labels = np.zeros((levels, len(types)))
+        self.geometry = cfg["stairs_geometry"]
+        if self.geometry not in ("boxes", "heightfield"):
+            raise ConfigError(f"env.terrain.stairs_geometry must be boxes or heightfield, got '{self.geometry}'")
         for lv in range(levels):
             d = lv / max(levels - 1, 1)                # difficulty in [0, 1]
             for c, t in enumerate(types):
@@ -164,6 +206,44 @@ class Terrain:
                 self.heights[ix:ix + n, iy:iy + n] = tile
                 self.origins[lv, c] = ((lv + 0.5) * n * hs, (c + 0.5) * n * hs, tile[n // 2, n // 2])
                 self.labels[lv, c] = label
+                if self.geometry == "boxes" and t in ("stairs_up", "stairs_down"):
+                    if self.collision_heights is None:
+                        self.collision_heights = self.heights.copy()
+                    self.collision_heights[ix:ix + n, iy:iy + n] = self._add_step_boxes(tile, ix, iy)
+
+    def _add_step_boxes(self, tile, ix, iy):
+        """Stairs tile as solid boxes (vertical risers, exact at any spacing); returns the tile's collision heights.
+
+        A height field joins neighbouring samples by a ramp, so at 0.1 m spacing a 12 cm riser is a 50 deg
+        incline that a wheel rolls up whenever friction > tan(50 deg), where real stairs need the wheel lifted.
+        Every ring of equal height (one step's tread, a square annulus; or the pyramid's top square) becomes
+        four boxes (or one) from under the lowest tread up to the tread. The rings do not overlap, so a wheel
+        is tested against the one or two boxes under it. Under them the collision height field is flat at
+        the lowest tread, except the outer ring, kept at its height so the tile meets its neighbours.
+        """
+        hs, n = self.hs, tile.shape[0]
+        x = self.x0 + (ix + np.arange(n)) * hs       # sample coordinates
+        y = self.y0 + (iy + np.arange(n)) * hs
+        lo = float(tile.min())
+        bottom = lo - 0.1                            # m, boxes reach this far under the lowest tread
+        for v in np.unique(tile):
+            if v <= lo:
+                continue
+            ring = tile == v
+            ii, jj = np.flatnonzero(ring.any(1)), np.flatnonzero(ring.any(0))
+            xa, xb, ya, yb = x[ii[0]] - hs / 2, x[ii[-1]] + hs / 2, y[jj[0]] - hs / 2, y[jj[-1]] + hs / 2
+            hole = ~ring[ii[0]:ii[-1] + 1, jj[0]:jj[-1] + 1]    # the inner rings, a centred square
+            if hole.any():
+                hi_, hj = np.flatnonzero(hole.any(1)) + ii[0], np.flatnonzero(hole.any(0)) + jj[0]
+                ha, hb, ka, kb = x[hi_[0]] - hs / 2, x[hi_[-1]] + hs / 2, y[hj[0]] - hs / 2, y[hj[-1]] + hs / 2
+                parts = ((xa, xb, ya, ka), (xa, xb, kb, yb), (xa, ha, ka, kb), (hb, xb, ka, kb))
+            else:
+                parts = ((xa, xb, ya, yb),)
+            for x0, x1, y0, y1 in parts:
+                self.boxes.append((((x0 + x1) / 2, (y0 + y1) / 2, (v + bottom) / 2),
+                                   ((x1 - x0) / 2, (y1 - y0) / 2, (v - bottom) / 2)))
+        edge = tile[0, 0]
+        return np.where(tile == edge, edge, lo)
 
     def _tile(self, kind, d, n, cfg, rng):
         """Heights of one n x n tile of difficulty d, and its label (step height, 0 off stairs)."""
@@ -239,16 +319,16 @@ class Terrain:
         self.lane_y = (np.arange(len(lanes)) + 0.5) * lane_w
         self.origins = np.zeros((1, len(lanes), 3))
         self.labels = np.zeros((1, len(lanes)))
-        self.boxes = []     # (centre xyz, half sizes xyz) of the solid steps and lips MuJoCo collides with
+        boxes = []          # the solid steps and lips (collided with when geometry is boxes)
         for i, (edges, tops, top_x, lane) in enumerate(profiles):
             y_half = lane_w / 2
             for k, (x0, top) in enumerate(zip(edges, tops)):
                 x1 = edges[k + 1] if k + 1 < len(edges) else length
                 # solid from 0.1 m under the ground up to the tread
-                self.boxes.append((((x0 + x1) / 2, self.lane_y[i], (top - 0.1) / 2),
-                                   ((x1 - x0) / 2, y_half, (top + 0.1) / 2)))
+                boxes.append((((x0 + x1) / 2, self.lane_y[i], (top - 0.1) / 2),
+                              ((x1 - x0) / 2, y_half, (top + 0.1) / 2)))
                 if lane["lip"] > 0:   # one height-map sample wide, as in the height map
-                    self.boxes.append(((x0 + hs / 2, self.lane_y[i], top + lane["lip"] / 2),
+                    boxes.append(((x0 + hs / 2, self.lane_y[i], top + lane["lip"] / 2),
                                        (hs / 2, y_half, lane["lip"] / 2)))
             # a step's rise sits at its edge: samples at x >= edge take that step's height
             idx = np.searchsorted(edges, xs + 1e-9, side="right") - 1
@@ -261,6 +341,8 @@ class Terrain:
             self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)
             self.labels[0, i] = lane["riser"]
         self.types = [f"lane{i}" for i in range(len(lanes))]
+        if self.geometry == "boxes":
+            self.boxes = boxes
 
     # -- queries -------------------------------------------------------------------------------
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -274,29 +356,30 @@ class Terrain:
         return self._min4.ravel()[i * ny + j]
 
     def add_to_spec(self, spec: mujoco.MjSpec):
-        """Add the terrain to a robot spec: the height field, or for stairs lanes a ground plane and boxes
-        (stairs.geometry: heightfield collides with the lanes' height map instead, as in training).
+        """Add the terrain to a robot spec: the height field (or, for box stairs lanes, a ground plane) and
+        the boxes (stairs lanes and, with stairs_geometry: boxes, the training grid's stairs tiles).
 
-        The lanes' steps are boxes: their edges are exact at any tread, and a wheel's collision with a
-        box is analytic, where the height field tests every prism under the wheel (at the 1-2 cm
-        spacing exact treads need, 3-6x the cost of a whole physics step at 5 cm).
+        Steps are boxes: their edges are exact at any tread, and a wheel's collision with a box is
+        analytic, where the height field tests every prism under the wheel (at the 1-2 cm spacing exact
+        treads need, 3-6x the cost of a whole physics step at 5 cm).
         """
         if self.mode == "stairs" and self.geometry == "boxes":
             self._add_geom(spec, "ground", mujoco.mjtGeom.mjGEOM_PLANE, [0, 0, 0], [0, 0, 1])
-            for k, (pos, half) in enumerate(self.boxes):
-                self._add_geom(spec, f"step{k}", mujoco.mjtGeom.mjGEOM_BOX, pos, half)
-            return
-        nx, ny = self.heights.shape
-        lo, hi = float(self.heights.min()), float(self.heights.max())
-        elev = max(hi - lo, 1e-3)
-        hf = spec.add_hfield()
-        hf.name = "terrain"
-        hf.nrow, hf.ncol = ny, nx            # MuJoCo: rows run along y, columns along x
-        hf.size = [(nx - 1) * self.hs / 2, (ny - 1) * self.hs / 2, elev, 1.0]
-        hf.userdata = ((self.heights.T - lo) / elev).ravel().astype(np.float32).tolist()
-        g = self._add_geom(spec, "terrain", mujoco.mjtGeom.mjGEOM_HFIELD,
-                           [self.x0 + (nx - 1) * self.hs / 2, self.y0 + (ny - 1) * self.hs / 2, lo], [0, 0, 0])
-        g.hfieldname = "terrain"
+        else:
+            h = self.heights if self.collision_heights is None else self.collision_heights
+            nx, ny = h.shape
+            lo, hi = float(h.min()), float(h.max())
+            elev = max(hi - lo, 1e-3)
+            hf = spec.add_hfield()
+            hf.name = "terrain"
+            hf.nrow, hf.ncol = ny, nx            # MuJoCo: rows run along y, columns along x
+            hf.size = [(nx - 1) * self.hs / 2, (ny - 1) * self.hs / 2, elev, 1.0]
+            hf.userdata = ((h.T - lo) / elev).ravel().astype(np.float32).tolist()
+            g = self._add_geom(spec, "terrain", mujoco.mjtGeom.mjGEOM_HFIELD,
+                               [self.x0 + (nx - 1) * self.hs / 2, self.y0 + (ny - 1) * self.hs / 2, lo], [0, 0, 0])
+            g.hfieldname = "terrain"
+        for k, (pos, half) in enumerate(self.boxes):
+            self._add_geom(spec, f"step{k}", mujoco.mjtGeom.mjGEOM_BOX, pos, half)
 
     @staticmethod
     def _add_geom(spec, name, kind, pos, size):
@@ -875,7 +958,8 @@ class WheelLeggedEnv:
         return d
 
     def _terrain_checksum(self) -> str:
-        return hashlib.sha1(self.terrain.heights.tobytes()).hexdigest()
+        boxes = np.array([np.concatenate(b) for b in self.terrain.boxes]).tobytes()
+        return hashlib.sha1(self.terrain.heights.tobytes() + boxes).hexdigest()
 
     def load_state_dict(self, d: dict) -> None:
         """Restore a state_dict() of an environment built with the same config and num_envs."""

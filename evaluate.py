@@ -421,8 +421,11 @@ def method_label(variant: str, paper: dict) -> str:
 def load_agent(path: str):
     """(cfg, agent, ckpt) via dynawm.load_checkpoint, with every failure as an EvalError."""
     import dynawm
+    from env import upgrade_config
     try:
-        return dynawm.load_checkpoint(path, device="cpu")
+        cfg, agent, ckpt = dynawm.load_checkpoint(path, device="cpu")
+        ckpt["config"] = cfg = upgrade_config(cfg)[0]    # keys added since it was written: env.LEGACY_VALUES
+        return cfg, agent, ckpt
     except (FileNotFoundError, ValueError) as e:
         raise EvalError(str(e)) from None
     except (KeyError, TypeError, AttributeError) as e:

@@ -27,7 +27,7 @@ import torch
 import yaml
 
 import dynawm
-from env import ConfigError, WheelLeggedEnv, apply_overrides, load_config
+from env import ConfigError, WheelLeggedEnv, apply_overrides, load_config, upgrade_config
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
 METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
@@ -52,6 +52,9 @@ def parse_args(argv):
     p.add_argument("--device", help="cpu | cuda | auto (runner.device)")
     p.add_argument("--run-dir", help="run folder (default: runs/<YYYYmmdd-HHMMSS>-<variant>)")
     p.add_argument("--resume", metavar="CKPT", help="continue from a full checkpoint")
+    p.add_argument("--new-env", action="store_true",
+                   help="with --resume: continue networks, optimizers and iteration count on a freshly built and "
+                        "reset environment (e.g. after --set env.terrain...), instead of restoring its state")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still go to metrics.csv)")
     p.add_argument("--plot", nargs="+", metavar="RUN_DIR",
                    help="only plot: overlay the training curves of these run folders into --out (no training)")
@@ -84,7 +87,10 @@ def resolve_config(args, ckpt=None) -> dict:
     """config.yaml (or the checkpoint's config on --resume) <- profile <- --set <- flags."""
     profile = []
     if ckpt is not None:
-        cfg = ckpt["config"]
+        cfg, filled = upgrade_config(ckpt["config"])
+        if filled:
+            print(f"note: {args.resume} predates config keys {filled}; using the values that reproduce its "
+                  "training (env.LEGACY_VALUES)", file=sys.stderr)
     else:
         cfg = load_config(args.config)
     if args.profile:
@@ -255,6 +261,8 @@ class Run:
     """Everything one training run holds: config, env, agent, trainer, run folder, logs."""
 
     def __init__(self, args):
+        if args.new_env and not args.resume:
+            raise ConfigError("--new-env needs --resume")
         ckpt = dynawm.read_checkpoint(args.resume) if args.resume else None
         if ckpt is not None and "optimizer" not in ckpt:
             raise ValueError(f"{args.resume} is a slim checkpoint (no optimizer/env state); resume needs a full one")
@@ -278,13 +286,19 @@ class Run:
             dynawm.load_networks(self.agent, ckpt)
             for k, opt in self.trainer.optimizers.items():
                 opt.load_state_dict(ckpt["optimizer"][k])
-            env_state = dynawm.from_saveable(ckpt["env_state"])
-            env.load_state_dict(env_state["env"])
-            self.stats.ret[:] = env_state["episode_return"]
             set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
-            self.obs = env.get_observations()
+            if args.new_env:
+                self.obs = env.reset()
+            else:
+                env_state = dynawm.from_saveable(ckpt["env_state"])
+                try:
+                    env.load_state_dict(env_state["env"])
+                except ValueError as e:
+                    raise ValueError(f"{args.resume}: {e}; --new-env continues its networks on a fresh environment") from None
+                self.stats.ret[:] = env_state["episode_return"]
+                self.obs = env.get_observations()
         else:
             self.obs = env.reset()
         self.dir = args.run_dir or os.path.join(run["run_root"], f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{self.variant}")

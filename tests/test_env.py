@@ -324,3 +324,52 @@ def test_stairs_heightfield_geometry_collides_with_the_height_map():
     assert e.base_pos[0, 2] == pytest.approx(0.48 + e.nominal_height, abs=0.03)
     with pytest.raises(E.ConfigError, match="geometry"):
         make_env(1, overrides=("env.terrain.mode=stairs", "env.terrain.stairs.geometry=mesh"), lanes=[LANE])
+
+
+def test_curriculum_stairs_tiles_collide_as_boxes_with_vertical_risers():
+    e = make_env(1)
+    T, m = e.terrain, e.model
+    types = e.cfg["terrain"]["types"]
+    assert T.geometry == "boxes" and len(T.boxes) > 0
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    gid = np.array([-1], np.int32)
+    rng = np.random.default_rng(1)
+
+    def surface(x, y):           # MuJoCo's surface height under (x, y): a ray from 5 m up
+        return 5.0 - mujoco.mj_ray(m, d, np.array([x, y, 5.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, gid)
+
+    for c in (types.index("stairs_up"), types.index("stairs_down")):
+        for level in (0, 9):
+            ox, oy, _ = T.origins[level, c]
+            for x, y in rng.uniform(-4.0, 4.0, (100, 2)) + (ox, oy):
+                h = T.heights[int(round((x - T.x0) / T.hs)), int(round((y - T.y0) / T.hs))]
+                assert surface(x, y) == pytest.approx(h, abs=1e-4)
+    # the riser is vertical: 1 mm either side of a riser line the surface differs by the full step
+    c, level = types.index("stairs_up"), 9
+    ox, oy, _ = T.origins[level, c]
+    step = T.labels[level, c]
+    ys = oy + np.arange(-3.0, 3.0, 0.001)
+    prof = np.array([surface(ox, y) for y in ys])
+    jumps = np.flatnonzero(np.abs(np.diff(prof)) > 1e-6)
+    assert len(jumps) > 10 and np.abs(np.diff(prof)[jumps]) == pytest.approx(np.full(len(jumps), step), abs=1e-4)
+    # height field only: no boxes, and the terrain checksum tells the two apart
+    h = make_env(1, overrides=("env.terrain.stairs_geometry=heightfield",))
+    assert h.terrain.boxes == [] and h.model.ngeom == m.ngeom - len(T.boxes)
+    assert h._terrain_checksum() != e._terrain_checksum()
+    with pytest.raises(E.ConfigError, match="stairs_geometry"):
+        make_env(1, overrides=("env.terrain.stairs_geometry=mesh",))
+
+
+def test_upgrade_config_fills_legacy_values_and_names_other_gaps():
+    cfg = E.load_config(None)
+    del cfg["env"]["commands"]["heading_command"], cfg["env"]["terrain"]["stairs_geometry"]
+    up, filled = E.upgrade_config(cfg)
+    assert sorted(filled) == ["env.commands.heading_command", "env.terrain.stairs_geometry"]
+    assert up["env"]["commands"]["heading_command"] is False
+    assert up["env"]["terrain"]["stairs_geometry"] == "heightfield"
+    assert "heading_command" not in cfg["env"]["commands"]           # the input is not modified
+    assert E.upgrade_config(E.load_config(None))[1] == []
+    del cfg["env"]["sim"]["dt"]
+    with pytest.raises(E.ConfigError, match=r"env\.sim\.dt"):
+        E.upgrade_config(cfg)

@@ -188,3 +188,40 @@ def test_plot_overlays_runs_and_names_a_missing_one(tmp_path, capsys):
     assert out.stat().st_size > 10_000
     assert train.main(["--plot", str(tmp_path / "a"), str(tmp_path / "nope")]) == 2
     assert "no metrics.csv in" in capsys.readouterr().err
+
+
+def test_new_env_resume_continues_networks_on_another_terrain(tmp_path, capsys):
+    d, e = str(tmp_path / "d"), str(tmp_path / "e")
+    assert main_in_process("--iterations", "2", "--run-dir", d) == 0
+    last = os.path.join(d, "checkpoints", "last.pt")
+    before = torch.load(last, weights_only=True)
+    capsys.readouterr()
+    # a changed terrain cannot take the saved robot states: one line naming --new-env
+    code = main_in_process("--resume", last, "--set", "env.terrain.mode=curriculum",
+                           "--set", "env.terrain.tile_size=2.0", "--iterations", "3", "--run-dir", e)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "another terrain" in err and "--new-env" in err and len(err.splitlines()) == 1, err
+    assert main_in_process("--new-env", "--iterations", "3", "--run-dir", e) == 2
+    assert "--new-env needs --resume" in capsys.readouterr().err
+    # with --new-env: iteration, optimizers and networks continue (one more update), the env is the new one
+    assert main_in_process("--resume", last, "--new-env", "--set", "env.terrain.mode=curriculum",
+                           "--set", "env.terrain.tile_size=2.0", "--iterations", "3", "--run-dir", e) == 0
+    after = torch.load(os.path.join(e, "checkpoints", "last.pt"), weights_only=True)
+    assert after["iteration"] == 3 and after["config"]["env"]["terrain"]["mode"] == "curriculum"
+    adam = after["optimizer"]["ppo"]["state"][0]["step"]
+    assert float(adam) == float(before["optimizer"]["ppo"]["state"][0]["step"]) + 2 * 2   # epochs x minibatches
+    assert [int(r["iteration"]) for r in rows(e)] == [3]
+
+
+def test_resume_fills_keys_added_since_with_their_old_values(tmp_path, capsys):
+    d = str(tmp_path / "d")
+    assert main_in_process("--iterations", "1", "--run-dir", d) == 0
+    last = os.path.join(d, "checkpoints", "last.pt")
+    ck = torch.load(last, weights_only=True)
+    del ck["config"]["env"]["terrain"]["stairs_geometry"]      # as written before the key existed
+    torch.save(ck, last)
+    capsys.readouterr()
+    assert main_in_process("--resume", last, "--iterations", "2", "--run-dir", d) == 0
+    assert "env.terrain.stairs_geometry" in capsys.readouterr().err
+    cfg = torch.load(last, weights_only=True)["config"]
+    assert cfg["env"]["terrain"]["stairs_geometry"] == "heightfield"    # what it trained on
