@@ -43,8 +43,8 @@ env:
     max_slope_deg: 30.0       # deg at the top level (§IV-A: slopes <= 30 deg)
     step_height: [0.02, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m; README "Choices")
     step_tread: 0.30          # m (a multiple of horizontal_scale keeps treads exact)
-    stairs_geometry: boxes    # stairs tiles collide as boxes: vertical risers, as real stairs | heightfield: risers
-                              # are ramps horizontal_scale wide, which wheels roll up (README "Choices")
+    stairs_geometry: heightfield   # stairs tiles collide with the height field: risers are ramps horizontal_scale
+                              # wide, which wheels roll up | boxes: vertical risers, as real stairs (README "Choices")
     max_discrete_height: 0.16 # m at the top level (§IV-A: <= 0.16 m)
     discrete_num_blocks: 40   # blocks per tile
     discrete_block_size: [0.4, 1.2]   # m, block side length range

@@ -327,7 +327,7 @@ def test_stairs_heightfield_geometry_collides_with_the_height_map():
 
 
 def test_curriculum_stairs_tiles_collide_as_boxes_with_vertical_risers():
-    e = make_env(1)
+    e = make_env(1, overrides=("env.terrain.stairs_geometry=boxes",))
     T, m = e.terrain, e.model
     types = e.cfg["terrain"]["types"]
     assert T.geometry == "boxes" and len(T.boxes) > 0
@@ -353,8 +353,8 @@ def test_curriculum_stairs_tiles_collide_as_boxes_with_vertical_risers():
     prof = np.array([surface(ox, y) for y in ys])
     jumps = np.flatnonzero(np.abs(np.diff(prof)) > 1e-6)
     assert len(jumps) > 10 and np.abs(np.diff(prof)[jumps]) == pytest.approx(np.full(len(jumps), step), abs=1e-4)
-    # height field only: no boxes, and the terrain checksum tells the two apart
-    h = make_env(1, overrides=("env.terrain.stairs_geometry=heightfield",))
+    # height field only (the default): no boxes, and the terrain checksum tells the two apart
+    h = make_env(1)
     assert h.terrain.boxes == [] and h.model.ngeom == m.ngeom - len(T.boxes)
     assert h._terrain_checksum() != e._terrain_checksum()
     with pytest.raises(E.ConfigError, match="stairs_geometry"):
