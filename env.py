@@ -329,7 +329,7 @@ class Terrain:
                               ((x1 - x0) / 2, y_half, (top + 0.1) / 2)))
                 if lane["lip"] > 0:   # one height-map sample wide, as in the height map
                     boxes.append(((x0 + hs / 2, self.lane_y[i], top + lane["lip"] / 2),
-                                       (hs / 2, y_half, lane["lip"] / 2)))
+                                  (hs / 2, y_half, lane["lip"] / 2)))
             # a step's rise sits at its edge: samples at x >= edge take that step's height
             idx = np.searchsorted(edges, xs + 1e-9, side="right") - 1
             prof = np.where(idx >= 0, tops[np.clip(idx, 0, None)], 0.0)
