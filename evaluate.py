@@ -482,8 +482,8 @@ def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: floa
                   noise: bool = False, randomize: bool = False, overrides=(), start_x=None) -> dict:
     """The checkpoint's env config turned into an evaluation scene: stairs lanes, fixed forward
     command (and heading +x where the checkpoint trained on heading commands), no curriculum;
-    noise and randomization off unless asked; `friction` = [lo, hi] draws only friction (the other randomized parameters held at their nominal values); `start_x`
-    moves the spawn point along the run-up."""
+    noise and randomization off unless asked; `friction` = [lo, hi] draws only friction (the other
+    randomized parameters held at their nominal values); `start_x` moves the spawn point along the run-up."""
     c = copy.deepcopy(cfg_env)
     c["terrain"]["mode"] = "stairs"
     c["terrain"]["curriculum"] = False
