@@ -122,6 +122,9 @@ LEGACY_VALUES = {
     "env.commands.heading_gain": 0.5,         # unused when heading_command is false
     "env.terrain.stairs.geometry": "boxes",   # evaluation lanes were always boxes
     "env.terrain.stairs_geometry": "heightfield",   # training stairs tiles were height-field ramps
+    "env.rewards.scales.stairs_air_time": 0.0,   # no stepping aid
+    "env.rewards.air_time_min": 0.15,         # unused when the aid's weight is 0
+    "env.rewards.air_time_max": 0.5,          # unused when the aid's weight is 0
 }
 
 
@@ -520,7 +523,8 @@ class WheelLeggedEnv:
         for name in self.reward_scales:
             if not hasattr(self, f"_reward_{name}"):
                 raise ConfigError(f"env.rewards.scales: no reward term '{name}'")
-        self.reward_terms = list(self.reward_scales)
+        # a term weighted 0 is neither computed nor logged (legged_gym), so an unused aid costs nothing
+        self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
 
         # -- per-robot state ---------------------------------------------------------------------
         self.commands = np.zeros((N, 2))            # v_x (m/s), omega_z (rad/s)
@@ -547,6 +551,9 @@ class WheelLeggedEnv:
         # curriculum: a robot keeps its column (type / lane) and moves between rows (levels)
         n_levels, n_types = self.terrain.origins.shape[:2]
         self.terrain_type = np.arange(N) % n_types
+        # robots whose column is a stairs-up tile: where the stepping aid `stairs_air_time` pays
+        stairs_up_cols = [c for c, t in enumerate(self.terrain.types) if t == "stairs_up"]
+        self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols)
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0
         self.terrain_level = self.rng.integers(0, init_max + 1, N)
         self.env_origins = np.zeros((N, 3))
@@ -558,6 +565,8 @@ class WheelLeggedEnv:
         self.joint_pos, self.joint_vel = np.zeros((N, 8)), np.zeros((N, 8))
         self.wheel_forces, self.wheel_pos_b = np.zeros((N, 2, 3)), np.zeros((N, 2, 3))
         self.wheel_contact = np.zeros((N, 2), bool)
+        self.wheel_air_time = np.zeros((N, 2))      # s each wheel has been off the ground, 0 in contact
+        self.touchdown_air_time = np.zeros((N, 2))  # s of flight that ended at this step (0 if none)
         self.terrain_label = np.zeros(N)
 
     @staticmethod
@@ -617,6 +626,8 @@ class WheelLeggedEnv:
         self.episode_step += 1
         self.command_timer += self.dt
         self.commanded_distance += np.abs(self.commands[:, 0]) * self.dt
+        self.touchdown_air_time = np.where(self.wheel_contact, self.wheel_air_time, 0.0)
+        self.wheel_air_time = np.where(self.wheel_contact, 0.0, self.wheel_air_time + self.dt)
 
         # rewards: each term times its weight and dt (reward per policy step = weighted rate x dt)
         terms = np.stack([getattr(self, f"_reward_{n}")() for n in self.reward_terms], 1)
@@ -796,6 +807,14 @@ class WheelLeggedEnv:
         # implemented as written.
         return np.linalg.norm(np.maximum(0.0, self.joint_pos[:, HIP] - self.cfg["rewards"]["hip_rate_threshold"]), axis=1)
 
+    def _reward_stairs_air_time(self):
+        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
+        # while v_x is commanded, each touchdown pays its flight time above air_time_min, capped at
+        # air_time_max (legged_gym's feet_air_time, positive part). A vertical riser needs a lifted wheel.
+        r = self.cfg["rewards"]
+        paid = np.clip(self.touchdown_air_time - r["air_time_min"], 0.0, r["air_time_max"] - r["air_time_min"])
+        return paid.sum(1) * (self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1))
+
     # ------------------------------------------------------------------------------------------
     # Termination, curriculum, resets
     # ------------------------------------------------------------------------------------------
@@ -923,6 +942,8 @@ class WheelLeggedEnv:
         self.last_last_actions[ids] = 0.0
         self.last_joint_vel[ids] = 0.0
         self.last_base_vel_w[ids] = 0.0
+        self.wheel_air_time[ids] = 0.0
+        self.touchdown_air_time[ids] = 0.0
         self._resample_commands(ids)
 
     # ------------------------------------------------------------------------------------------
@@ -944,7 +965,8 @@ class WheelLeggedEnv:
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
-                     "env_origins", "_expected_time")
+                     "env_origins", "_expected_time", "wheel_air_time")
+    _STATE_ADDED_LATER = ("wheel_air_time",)   # absent from older checkpoints: starts from its reset value
     _SIM_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
 
     def state_dict(self) -> dict:
@@ -968,7 +990,10 @@ class WheelLeggedEnv:
         if d["terrain_checksum"] != self._terrain_checksum():
             raise ValueError("env state was saved on another terrain (different terrain config or seed)")
         for k in self._STATE_ARRAYS:
-            getattr(self, k)[...] = np.asarray(d[k])
+            if k in d:
+                getattr(self, k)[...] = np.asarray(d[k])
+            elif k not in self._STATE_ADDED_LATER:
+                raise ValueError(f"env state lacks '{k}'")
         self._write_dynamics(np.arange(self.num_envs))
         for f in self._SIM_FIELDS:
             self.batch.bind(f)[...] = np.asarray(d["sim"][f])

@@ -78,6 +78,40 @@ def test_reward_terms_on_hand_built_state():
     assert e._reward_torques() == pytest.approx([800.0, 800.0])
 
 
+def test_stairs_air_time_pays_flight_on_stairs_up_tiles_only():
+    # curriculum grid of 7 columns: robot i is on column i % 7; columns 2 and 3 are stairs_up
+    e = make_env(7, overrides=("env.rewards.scales.stairs_air_time=100.0",))
+    e.reset()
+    assert e.on_stairs_up.tolist() == [False, False, True, True, False, False, False]
+    assert "stairs_air_time" in e.reward_terms
+    e.commands[:, 0] = 0.5
+    e.commands[3, 0] = 0.05          # below the 0.1 m/s command gate
+    # left wheel: 0.40 s of flight ends now -> pays 0.40 - 0.15 = 0.25; right wheel: 0.70 s -> capped at 0.35
+    e.touchdown_air_time = np.tile([0.40, 0.70], (7, 1))
+    assert e._reward_stairs_air_time() == pytest.approx([0, 0, 0.60, 0, 0, 0, 0])
+    e.touchdown_air_time[:] = 0.10   # short hops pay nothing (no negative part)
+    assert e._reward_stairs_air_time() == pytest.approx(np.zeros(7))
+
+
+def test_wheel_air_time_counts_flight_and_touchdown():
+    e = make_env(2, overrides=FLAT + ("env.randomization.enabled=false",))
+    e.reset()
+    assert "stairs_air_time" not in e.reward_terms      # weight 0 (the paper): neither computed nor logged
+    lift = np.zeros((2, 8), np.float32)
+    lift[0, 1], lift[0, 2] = -2.0, 4.0                    # robot 0 folds its left leg: hip up, knee in
+    flew = 0
+    for _ in range(10):
+        e.step(lift)
+        flew += not e.wheel_contact[0, 0]
+    assert flew >= 3 and e.wheel_contact[1].all()
+    assert e.wheel_air_time[0, 0] == pytest.approx(flew * 0.02) and e.wheel_air_time[1].max() == 0.0
+    for _ in range(50):
+        e.step(np.zeros((2, 8), np.float32))
+        if e.touchdown_air_time[0, 0] > 0:
+            break
+    assert e.touchdown_air_time[0, 0] >= flew * 0.02 - 1e-9 and e.wheel_air_time[0, 0] == 0.0
+
+
 def test_total_reward_is_weighted_sum_of_logged_terms():
     e = make_env(4, overrides=FLAT + ("env.randomization.enabled=false",))
     e.reset()
