@@ -93,6 +93,7 @@ env:
     hip_rate_threshold: 0.05  # rad
     air_time_min: 0.15        # s, stairs_air_time pays flight beyond this per touchdown
     air_time_max: 0.5         # s, ... and up to this
+    clearance_max: 0.2        # m, stairs_clearance counts a lifted wheel's height up to this (top riser 0.18)
     scales:
       tracking_lin_vel: 7.0
       tracking_ang_vel: 4.0
@@ -107,6 +108,7 @@ env:
       leg_pos_bias: -0.8
       hip_rate: 0.1
       stairs_air_time: 0.0    # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
+      stairs_clearance: 0.0   # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
   termination:
     contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank
                               # touches the nosing on every climb of a riser above ~12 cm (README "Choices")

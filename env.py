@@ -125,6 +125,8 @@ LEGACY_VALUES = {
     "env.rewards.scales.stairs_air_time": 0.0,   # no stepping aid
     "env.rewards.air_time_min": 0.15,         # unused when the aid's weight is 0
     "env.rewards.air_time_max": 0.5,          # unused when the aid's weight is 0
+    "env.rewards.scales.stairs_clearance": 0.0,   # no stepping aid
+    "env.rewards.clearance_max": 0.2,         # unused when the aid's weight is 0
 }
 
 
@@ -475,6 +477,7 @@ class WheelLeggedEnv:
         assert [m.actuator(i).name for i in range(m.nu)] == JOINT_NAMES
         self.base_body = m.body("base").id
         self.wheel_bodies = np.array([m.body("wheel_L").id, m.body("wheel_R").id])
+        self.wheel_radius = float(m.geom("wheel_L").size[0])     # m
         self.contact_bodies = np.array([m.body(b).id for b in cfg["termination"]["contact_bodies"]])
         self.robot_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] != 0])
         key = m.keyframe("home")
@@ -565,6 +568,7 @@ class WheelLeggedEnv:
         self.joint_pos, self.joint_vel = np.zeros((N, 8)), np.zeros((N, 8))
         self.wheel_forces, self.wheel_pos_b = np.zeros((N, 2, 3)), np.zeros((N, 2, 3))
         self.wheel_contact = np.zeros((N, 2), bool)
+        self.wheel_pos_w = np.zeros((N, 2, 3))      # m, wheel centres in the world frame
         self.wheel_air_time = np.zeros((N, 2))      # s each wheel has been off the ground, 0 in contact
         self.touchdown_air_time = np.zeros((N, 2))  # s of flight that ended at this step (0 if none)
         self.terrain_label = np.zeros(N)
@@ -704,6 +708,7 @@ class WheelLeggedEnv:
         rel = xpos[:, self.wheel_bodies] - xpos[:, None, self.base_body]
         for k in range(2):
             self.wheel_pos_b[ids, k] = quat_rotate_inverse(quat, rel[:, k])
+        self.wheel_pos_w[ids] = xpos[:, self.wheel_bodies]
         self.terrain_label[ids] = self.terrain.labels[self.terrain_level[ids], self.terrain_type[ids]]
 
     def _proprio(self, clean: bool) -> np.ndarray:
@@ -814,6 +819,16 @@ class WheelLeggedEnv:
         r = self.cfg["rewards"]
         paid = np.clip(self.touchdown_air_time - r["air_time_min"], 0.0, r["air_time_max"] - r["air_time_min"])
         return paid.sum(1) * (self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1))
+
+    def _reward_stairs_clearance(self):
+        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
+        # while v_x is commanded, each wheel off the ground earns its height above the terrain under its
+        # centre, up to clearance_max and divided by it (0..2 per robot): a riser h needs h of clearance.
+        r = self.cfg["rewards"]
+        w = self.wheel_pos_w
+        h = w[..., 2] - self.wheel_radius - self.terrain.height_at(w[..., 0], w[..., 1])
+        lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
+        return lifted.sum(1) * (self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1))
 
     # ------------------------------------------------------------------------------------------
     # Termination, curriculum, resets

@@ -93,6 +93,23 @@ def test_stairs_air_time_pays_flight_on_stairs_up_tiles_only():
     assert e._reward_stairs_air_time() == pytest.approx(np.zeros(7))
 
 
+def test_stairs_clearance_pays_lifted_wheel_height_on_stairs_up_tiles():
+    e = make_env(7, overrides=("env.rewards.scales.stairs_clearance=3.0",))
+    e.reset()
+    assert e.wheel_radius == pytest.approx(0.127)
+    e.commands[:, 0] = 0.5
+    col = 2                                             # robot 2 is on a stairs-up tile
+    x, y = e.env_origins[col, :2]                       # the flat spawn platform at the tile centre
+    ground = float(e.terrain.height_at(np.array(x), np.array(y)))
+    # left wheel lifted 0.05 m (pays 0.05 / 0.2), right wheel 0.30 m (capped at 1); robot 3 on the ground
+    e.wheel_pos_w[col] = [[x, y + 0.14, ground + 0.127 + 0.05], [x, y - 0.14, ground + 0.127 + 0.30]]
+    e.wheel_contact[col] = False
+    e.wheel_contact[3] = True
+    r = e._reward_stairs_clearance()
+    assert r[col] == pytest.approx(1.25)
+    assert r[3] == 0.0 and r[[0, 1, 4, 5, 6]].tolist() == [0.0] * 5     # in contact / not a stairs-up tile
+
+
 def test_wheel_air_time_counts_flight_and_touchdown():
     e = make_env(2, overrides=FLAT + ("env.randomization.enabled=false",))
     e.reset()
