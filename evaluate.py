@@ -1159,9 +1159,27 @@ def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: b
     return files
 
 
+def distinct_labels(results_list: list) -> list:
+    """Copies of the results whose method labels are unique: where checkpoints share one (same variant),
+    each gets its run folder and iteration appended, e.g. 'Ours [dynawm-boxes @ 816]'."""
+    labels = [r["method_label"] for r in results_list]
+    out = []
+    for r in results_list:
+        r = dict(r)
+        if labels.count(r["method_label"]) > 1:
+            folder, name = os.path.split(os.path.abspath(r["checkpoint"]))
+            # train.py writes <run>/checkpoints/{last,ckpt_NNNNNN}.pt: name the run; otherwise the file
+            generic = os.path.basename(folder) == "checkpoints" and (name == "last.pt" or name.startswith("ckpt_"))
+            run = os.path.basename(os.path.dirname(folder)) if generic else os.path.splitext(name)[0]
+            r["method_label"] += f" [{run} @ {r['iteration']}]"
+        out.append(r)
+    return out
+
+
 def write_compare(out_dir: str, results_list: list) -> list:
     """Combined tables (one row per method, paper reference columns) and comparison figures."""
     check_same_robot(results_list)
+    results_list = distinct_labels(results_list)
     os.makedirs(out_dir, exist_ok=True)
     paper = load_paper_results()
     write_json(os.path.join(out_dir, "results.json"), {"format_version": RESULTS_FORMAT, "methods": results_list})

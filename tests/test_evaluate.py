@@ -306,3 +306,13 @@ def test_scene_holds_heading_where_training_used_heading_commands():
     cfg["commands"]["heading_command"] = False
     c = ev.scene_env_cfg(cfg, [ev._lane(0.3, 0.12, 10)], 0.5, 30.0)
     assert c["commands"]["ang_vel_z"] == [0.0, 0.0]
+
+
+def test_compare_labels_are_made_distinct_for_one_method():
+    rows = [{"method_label": "Ours", "checkpoint": "/x/runs/a/checkpoints/last.pt", "iteration": 816},
+            {"method_label": "Ours", "checkpoint": "/x/checkpoints/dynawm.pt", "iteration": 600},
+            {"method_label": "CTS", "checkpoint": "/x/checkpoints/cts.pt", "iteration": 600}]
+    got = [r["method_label"] for r in ev.distinct_labels(rows)]
+    assert got == ["Ours [a @ 816]", "Ours [dynawm @ 600]", "CTS"]
+    assert rows[0]["method_label"] == "Ours"      # the inputs are not changed
+
