@@ -554,7 +554,7 @@ class WheelLeggedEnv:
         # curriculum: a robot keeps its column (type / lane) and moves between rows (levels)
         n_levels, n_types = self.terrain.origins.shape[:2]
         self.terrain_type = np.arange(N) % n_types
-        # robots whose column is a stairs-up tile: where the stepping aid `stairs_air_time` pays
+        # robots whose column is a stairs-up tile: where the stepping aids (stairs_air_time, stairs_clearance) pay
         stairs_up_cols = [c for c, t in enumerate(self.terrain.types) if t == "stairs_up"]
         self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols)
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0

@@ -218,10 +218,14 @@ def test_resume_fills_keys_added_since_with_their_old_values(tmp_path, capsys):
     assert main_in_process("--iterations", "1", "--run-dir", d) == 0
     last = os.path.join(d, "checkpoints", "last.pt")
     ck = torch.load(last, weights_only=True)
-    del ck["config"]["env"]["terrain"]["stairs_geometry"]      # as written before the key existed
+    del ck["config"]["env"]["terrain"]["stairs_geometry"]      # as written before these keys existed
+    del ck["config"]["env"]["rewards"]["scales"]["stairs_air_time"]
+    del ck["env_state"]["env"]["wheel_air_time"]
     torch.save(ck, last)
     capsys.readouterr()
     assert main_in_process("--resume", last, "--iterations", "2", "--run-dir", d) == 0
-    assert "env.terrain.stairs_geometry" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "env.terrain.stairs_geometry" in err and "env.rewards.scales.stairs_air_time" in err
     cfg = torch.load(last, weights_only=True)["config"]
     assert cfg["env"]["terrain"]["stairs_geometry"] == "heightfield"    # what it trained on
+    assert cfg["env"]["rewards"]["scales"]["stairs_air_time"] == 0.0
