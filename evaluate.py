@@ -1161,17 +1161,18 @@ def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: b
 
 def distinct_labels(results_list: list) -> list:
     """Copies of the results whose method labels are unique: where checkpoints share one (same variant),
-    each gets its run folder and iteration appended, e.g. 'Ours [dynawm-boxes @ 816]'."""
+    each gets its place in the list (as the --compare subfolders), run folder and iteration appended,
+    e.g. 'Ours [0: dynawm-boxes @ 816]'."""
     labels = [r["method_label"] for r in results_list]
     out = []
-    for r in results_list:
+    for i, r in enumerate(results_list):
         r = dict(r)
         if labels.count(r["method_label"]) > 1:
             folder, name = os.path.split(os.path.abspath(r["checkpoint"]))
             # train.py writes <run>/checkpoints/{last,ckpt_NNNNNN}.pt: name the run; otherwise the file
             generic = os.path.basename(folder) == "checkpoints" and (name == "last.pt" or name.startswith("ckpt_"))
             run = os.path.basename(os.path.dirname(folder)) if generic else os.path.splitext(name)[0]
-            r["method_label"] += f" [{run} @ {r['iteration']}]"
+            r["method_label"] += f" [{i}: {run} @ {r['iteration']}]"
         out.append(r)
     return out
 

@@ -99,7 +99,9 @@ def test_compare_from_results_json(quick_out, tmp_path):
     r = _run(["evaluate.py", "--compare", res, res, "--out", str(tmp_path)])
     assert r.returncode == 0, r.stderr
     md = (tmp_path / "tables.md").read_text()
-    assert md.count("| Ours | 35 cm |") == 2  # one row per method
+    # one row per checkpoint; the same checkpoint twice is told apart by its place in the list
+    rows = [line for line in md.splitlines() if "| 35 cm |" in line]
+    assert len(rows) == 2 and rows[0].startswith("| Ours [0: ") and rows[1].startswith("| Ours [1: ")
     assert len(json.loads((tmp_path / "results.json").read_text())["methods"]) == 2
 
 
@@ -313,6 +315,6 @@ def test_compare_labels_are_made_distinct_for_one_method():
             {"method_label": "Ours", "checkpoint": "/x/checkpoints/dynawm.pt", "iteration": 600},
             {"method_label": "CTS", "checkpoint": "/x/checkpoints/cts.pt", "iteration": 600}]
     got = [r["method_label"] for r in ev.distinct_labels(rows)]
-    assert got == ["Ours [a @ 816]", "Ours [dynawm @ 600]", "CTS"]
+    assert got == ["Ours [0: a @ 816]", "Ours [1: dynawm @ 600]", "CTS"]
     assert rows[0]["method_label"] == "Ours"      # the inputs are not changed
 
