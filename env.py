@@ -818,7 +818,7 @@ class WheelLeggedEnv:
         # air_time_max (legged_gym's feet_air_time, positive part). A vertical riser needs a lifted wheel.
         r = self.cfg["rewards"]
         paid = np.clip(self.touchdown_air_time - r["air_time_min"], 0.0, r["air_time_max"] - r["air_time_min"])
-        return paid.sum(1) * (self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1))
+        return paid.sum(1) * self._stepping_aid_on()
 
     def _reward_stairs_clearance(self):
         # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
@@ -828,7 +828,11 @@ class WheelLeggedEnv:
         w = self.wheel_pos_w
         h = w[..., 2] - self.wheel_radius - self.terrain.height_at(w[..., 0], w[..., 1])
         lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
-        return lifted.sum(1) * (self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1))
+        return lifted.sum(1) * self._stepping_aid_on()
+
+    def _stepping_aid_on(self) -> np.ndarray:
+        """Where the stepping aids pay: robots on stairs-up tiles told to drive (|v_x^cmd| > 0.1 m/s)."""
+        return self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1)
 
     # ------------------------------------------------------------------------------------------
     # Termination, curriculum, resets
@@ -958,7 +962,6 @@ class WheelLeggedEnv:
         self.last_joint_vel[ids] = 0.0
         self.last_base_vel_w[ids] = 0.0
         self.wheel_air_time[ids] = 0.0
-        self.touchdown_air_time[ids] = 0.0
         self._resample_commands(ids)
 
     # ------------------------------------------------------------------------------------------
