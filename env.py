@@ -116,17 +116,19 @@ def load_config(path: str | None = DEFAULT_CONFIG, overrides=()) -> dict:
 
 # Keys added after checkpoints were first written, with the value that reproduces what the code did before the
 # key existed; a checkpoint's config lacking one of these is filled in (upgrade_config), any other gap is an error.
+# CURRENT: a parameter that the legacy value of another key leaves unused; it takes config.yaml's value.
+CURRENT = "config.yaml's value"
 LEGACY_VALUES = {
     "env.commands.heading_command": False,    # ω_z was drawn from ang_vel_z directly
-    "env.commands.heading": [-3.14159, 3.14159],   # unused when heading_command is false
-    "env.commands.heading_gain": 0.5,         # unused when heading_command is false
+    "env.commands.heading": CURRENT,          # unused when heading_command is false
+    "env.commands.heading_gain": CURRENT,
     "env.terrain.stairs.geometry": "boxes",   # evaluation lanes were always boxes
     "env.terrain.stairs_geometry": "heightfield",   # training stairs tiles were height-field ramps
     "env.rewards.scales.stairs_air_time": 0.0,   # no stepping aid
-    "env.rewards.air_time_min": 0.15,         # unused when the aid's weight is 0
-    "env.rewards.air_time_max": 0.5,          # unused when the aid's weight is 0
-    "env.rewards.scales.stairs_clearance": 0.0,   # no stepping aid
-    "env.rewards.clearance_max": 0.2,         # unused when the aid's weight is 0
+    "env.rewards.scales.stairs_clearance": 0.0,
+    "env.rewards.air_time_min": CURRENT,      # unused when the aids weigh 0
+    "env.rewards.air_time_max": CURRENT,
+    "env.rewards.clearance_max": CURRENT,
 }
 
 
@@ -134,14 +136,16 @@ def upgrade_config(cfg: dict) -> tuple:
     """(config with LEGACY_VALUES filled in where missing, the dotted keys filled); ConfigError for any other
     key of config.yaml that the config lacks (a config from an incompatible version)."""
     cfg = copy.deepcopy(cfg)
+    reference = load_config(None)
     filled = []
     for key, value in LEGACY_VALUES.items():
         *path, leaf = key.split(".")
-        node = cfg
+        node, ref = cfg, reference
         for part in path:
             node = node.get(part) if isinstance(node, dict) else None
+            ref = ref[part]
         if isinstance(node, dict) and leaf not in node:
-            node[leaf] = copy.deepcopy(value)
+            node[leaf] = copy.deepcopy(ref[leaf] if value is CURRENT else value)
             filled.append(key)
 
     def missing(ref, have, prefix):
@@ -150,7 +154,7 @@ def upgrade_config(cfg: dict) -> tuple:
                 yield prefix + k
             elif isinstance(v, dict) and isinstance(have[k], dict) and k != "profiles":
                 yield from missing(v, have[k], f"{prefix}{k}.")
-    gaps = list(missing(load_config(None), cfg, ""))
+    gaps = list(missing(reference, cfg, ""))
     if gaps:
         raise ConfigError(f"config lacks keys {gaps}: written by an incompatible version of this code")
     return cfg, filled
