@@ -755,11 +755,13 @@ def grid_risers(results: dict) -> list:
 
 def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
                         noise: bool = False, randomize: bool = False, overrides=(), max_time_s=None, log=print,
-                        risers=None):
+                        risers=None, probe_only: bool = False):
     """Run the whole protocol on one checkpoint. Returns (results dict, probe samples per run).
 
     `max_time_s` caps every episode (--quick: a smoke test of the pipeline, not the paper's protocol).
     `risers` (m) replaces Table II's risers, e.g. lower ones for a policy still on the curriculum.
+    `probe_only` runs only the representation probe (Table I, PCA): the results then hold no
+    "success", "table5" or "flat" entries.
     """
     risers = [float(h) for h in (PROTOCOL["risers_m"] if risers is None else risers)]
     cfg, agent, ckpt = load_agent(path)
@@ -773,28 +775,20 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     t_start = time.time()
     for r in range(runs):
         s = seed + 1000 * r
-        flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw))
-        log(f"run {r + 1}/{runs}: flat-ground tracking done ({time.time() - t_start:.0f} s)")
-        grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s, **kw))
-        log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
-        for name, sc in PROTOCOL["table5"].items():
-            t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents, sc["command_vx_m_s"],
-                                            s + 1, friction=sc["friction"], **kw))
-        log(f"run {r + 1}/{runs}: Table V scenes done ({time.time() - t_start:.0f} s)")
+        if not probe_only:
+            flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw))
+            log(f"run {r + 1}/{runs}: flat-ground tracking done ({time.time() - t_start:.0f} s)")
+            grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s,
+                                        **kw))
+            log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
+            for name, sc in PROTOCOL["table5"].items():
+                t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents,
+                                                sc["command_vx_m_s"], s + 1, friction=sc["friction"], **kw))
+            log(f"run {r + 1}/{runs}: Table V scenes done ({time.time() - t_start:.0f} s)")
         probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw))
         log(f"run {r + 1}/{runs}: representation probe done, {len(probe_runs[-1]['height'])} samples "
             f"({time.time() - t_start:.0f} s)")
 
-    grid = []
-    for i, ln in enumerate(lanes):
-        cell = stairs_cell(grid_runs, lambda run, i=i: run["lane"] == i)
-        grid.append({"tread": ln["tread"], "riser": ln["riser"], **cell})
-    by_riser = {f"{rz:.2f}": stairs_cell(grid_runs, lambda run, rz=rz: np.isin(
-        run["lane"], [i for i, ln in enumerate(lanes) if ln["riser"] == rz])) for rz in risers}
-    table5 = {}
-    for name, sc in PROTOCOL["table5"].items():
-        table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["lane"].size, bool)),
-                        "lane": sc["lane"], "command_vx_m_s": sc["command_vx_m_s"], "friction": sc["friction"]}
     rep_runs = [representation_metrics(p) for p in probe_runs]
     results = {
         "format_version": RESULTS_FORMAT,
@@ -808,17 +802,27 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         "robot": robot_signature(ckpt),
         "protocol": {**copy.deepcopy(PROTOCOL), "risers_m": risers, "runs": runs, "agents_per_lane": agents, "seed": seed,
                      "noise": noise, "randomization": randomize, "overrides": list(overrides),
-                     "max_time_s": max_time_s,
+                     "max_time_s": max_time_s, "probe_only": probe_only,
                      "probe_robots_per_run": int(probe_runs[0]["num_robots"]),
                      "policy_dt_s": cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"],
                      "training_friction_range": cfg_env["randomization"]["friction"],
                      "stairs_scene": {k: v for k, v in stairs_scene().items() if k != "lanes"}},
-        "success": {"grid": grid, "by_riser": by_riser},
-        "table5": table5,
-        "flat": {k: mean_std([run[k] for run in flat_runs]) for k in flat_runs[0]},
         "representation": {**aggregate_representation(rep_runs), "per_run": rep_runs},
-        "wall_time_s": round(time.time() - t_start, 1),
     }
+    if not probe_only:
+        grid = []
+        for i, ln in enumerate(lanes):
+            cell = stairs_cell(grid_runs, lambda run, i=i: run["lane"] == i)
+            grid.append({"tread": ln["tread"], "riser": ln["riser"], **cell})
+        by_riser = {f"{rz:.2f}": stairs_cell(grid_runs, lambda run, rz=rz: np.isin(
+            run["lane"], [i for i, ln in enumerate(lanes) if ln["riser"] == rz])) for rz in risers}
+        table5 = {}
+        for name, sc in PROTOCOL["table5"].items():
+            table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["lane"].size, bool)),
+                            "lane": sc["lane"], "command_vx_m_s": sc["command_vx_m_s"], "friction": sc["friction"]}
+        results.update({"success": {"grid": grid, "by_riser": by_riser}, "table5": table5,
+                        "flat": {k: mean_std([run[k] for run in flat_runs]) for k in flat_runs[0]}})
+    results["wall_time_s"] = round(time.time() - t_start, 1)
     return results, probe_runs
 
 
@@ -906,7 +910,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
         out.append(f"- **{r['method_label']}** (`{r['variant']}`, iteration {r['iteration']}, policy {r['policy']}): "
                    f"`{r['checkpoint']}`; {pr['runs']} run{'s' if pr['runs'] != 1 else ''} x {pr['agents_per_lane']} agents"
                    + ("; **quick mode: episodes capped at %.0f s, not the paper protocol**" % pr["max_time_s"]
-                      if pr.get("max_time_s") else ""))
+                      if pr.get("max_time_s") else "")
+                   + ("; representation probe only (--probe-only)" if pr.get("probe_only") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
             "(paper_results.json); protocol in README.md, \"Evaluation\".", ""]
 
@@ -945,13 +950,17 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                        f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
                        f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
 
-    risers = _common_risers(results_list)
+    full = [r for r in results_list if "success" in r]   # --probe-only results hold Table I only
+    if not full:
+        out.append("")
+        return "\n".join(out)
+    risers = _common_risers(full)
     paper_risers = [h / 100 for h in paper.get("table2", {}).get("risers_cm", [])]
     out += ["", "## Table II: success rate (%) ↑", "",
             "| Method | Step width | " + " | ".join(f"{100 * h:.0f} cm" for h in risers) + " | "
             + " | ".join(f"Paper {100 * h:.0f}" for h in risers) + " |",
             "|---|---|" + "---|" * (2 * len(risers))]
-    for r in results_list:
+    for r in full:
         cells = {(c["tread"], c["riser"]): c for c in r["success"]["grid"]}
         pk = r.get("paper_key")
         for tread in sorted(PROTOCOL["treads_m"], reverse=True):  # the paper lists 35, 32, 26 cm
@@ -964,7 +973,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     out += ["", "## Flat-ground tracking (training commands, one 20 s episode per robot)", "",
             "| Method | v_x tracking (fraction of max) ↑ | ω_z tracking (fraction of max) ↑ | Fell (%) ↓ |",
             "|---|---|---|---|"]
-    for r in results_list:
+    for r in full:
         f = r.get("flat")
         if f:
             out.append(f"| {r['method_label']} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
@@ -974,7 +983,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             "| Scene | Method | Riser (cm) | Friction | Command (m/s) | Success (%) | E_smooth ↓ | E_acc ↓ | E_engy ↓ "
             "| Paper success | Paper E_smooth |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in PROTOCOL["table5"]:
-        for r in results_list:
+        for r in full:
             sc = r["table5"][name]
             ln = sc["lane"]
             pk = r.get("paper_key")
@@ -989,7 +998,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     out += ["", "## Motion quality per riser height (all treads; Fig. \"motion quality\")", "",
             "| Method | Riser (cm) | Success (%) | Fell (%) | Stalled (%) | Left lane (%) | E_smooth (rad², per step) ↓ "
             "| E_acc (m/s²) ↓ | E_engy (W) ↓ |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in results_list:
+    for r in full:
         for h in risers:
             c = r["success"]["by_riser"][f"{h:.2f}"]
             out.append(f"| {r['method_label']} | {100 * h:.0f} | {_fmt(c['success'], 1)} | {_fmt(c['fell'], 1)} | "
@@ -1136,17 +1145,25 @@ def save_latents(path: str, probe_runs: list) -> None:
     np.savez_compressed(path, **arrays)
 
 
+def _plot_figures(out_dir: str, results_list: list) -> list:
+    """The success, motion and spectrum figures into out_dir (success and motion only from results
+    with a stairs grid, i.e. not --probe-only); returns the file names."""
+    full = [r for r in results_list if "success" in r]
+    if full:
+        plot_success(full, os.path.join(out_dir, "success_vs_riser.png"))
+        plot_motion(full, os.path.join(out_dir, "motion_vs_riser.png"))
+    plot_spectrum(results_list, os.path.join(out_dir, "singular_spectrum.png"))
+    return (["success_vs_riser.png", "motion_vs_riser.png"] if full else []) + ["singular_spectrum.png"]
+
+
 def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: bool) -> list:
     """results.json, tables.md and the PNG figures of one checkpoint; returns the file names."""
     os.makedirs(out_dir, exist_ok=True)
     paper = load_paper_results()
-    files = ["results.json", "tables.md", "success_vs_riser.png", "motion_vs_riser.png", "singular_spectrum.png"]
     write_json(os.path.join(out_dir, "results.json"), results)
     with open(os.path.join(out_dir, "tables.md"), "w") as f:
         f.write(tables_markdown([results], paper))
-    plot_success([results], os.path.join(out_dir, "success_vs_riser.png"))
-    plot_motion([results], os.path.join(out_dir, "motion_vs_riser.png"))
-    plot_spectrum([results], os.path.join(out_dir, "singular_spectrum.png"))
+    files = ["results.json", "tables.md"] + _plot_figures(out_dir, [results])
     for enc in ("teacher", "student"):
         if probe_runs[0][enc] is not None:
             name = f"pca_{enc}.png"
@@ -1186,10 +1203,7 @@ def write_compare(out_dir: str, results_list: list) -> list:
     write_json(os.path.join(out_dir, "results.json"), {"format_version": RESULTS_FORMAT, "methods": results_list})
     with open(os.path.join(out_dir, "tables.md"), "w") as f:
         f.write(tables_markdown(results_list, paper))
-    plot_success(results_list, os.path.join(out_dir, "success_vs_riser.png"))
-    plot_motion(results_list, os.path.join(out_dir, "motion_vs_riser.png"))
-    plot_spectrum(results_list, os.path.join(out_dir, "singular_spectrum.png"))
-    return ["results.json", "tables.md", "success_vs_riser.png", "motion_vs_riser.png", "singular_spectrum.png"]
+    return ["results.json", "tables.md"] + _plot_figures(out_dir, results_list)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1467,7 +1481,7 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
     if path.endswith(".json"):
         return _read_results(path)
     res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
-                                      a.max_time_s, log, risers=a.risers)
+                                      a.max_time_s, log, risers=a.risers, probe_only=a.probe_only)
     files = write_outputs(out_dir, res, probes, a.save_latents)
     log(f"wrote {out_dir}/: " + ", ".join(files))
     return res
@@ -1501,6 +1515,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--risers", type=_riser_list, metavar="M,M,...",
                    help="Table II risers in metres instead of the paper's 0.12,0.16,0.18,0.20 (e.g. lower ones)")
+    p.add_argument("--probe-only", action="store_true",
+                   help="only the representation probe (Table I, PCA figure); minutes at the paper's 5 x 150")
     p.add_argument("--noise", action="store_true", help="observation noise on (default off)")
     p.add_argument("--randomize", action="store_true", help="domain randomization on (default off)")
     p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",

@@ -105,6 +105,28 @@ def test_compare_from_results_json(quick_out, tmp_path):
     assert len(json.loads((tmp_path / "results.json").read_text())["methods"]) == 2
 
 
+def test_probe_only_gives_the_full_runs_table1_and_mixes_in_compare(trained_ckpt, quick_out, tmp_path):
+    out = tmp_path / "probe"
+    r = _run(["evaluate.py", trained_ckpt, "--quick", "--probe-only", "--out", str(out)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "success_vs_riser.png" not in os.listdir(out) and "pca_teacher.png" in os.listdir(out)
+    res = json.loads((out / "results.json").read_text())
+    assert not {"success", "table5", "flat"} & set(res) and res["protocol"]["probe_only"]
+    full = json.loads((quick_out / "results.json").read_text())
+    # the probe draws its own seed, so skipping the other sections leaves its samples unchanged
+    assert res["representation"] == full["representation"]
+    md = (out / "tables.md").read_text()
+    assert "## Table I" in md and "## Table II" not in md
+
+    r = _run(["evaluate.py", "--compare", str(out / "results.json"), str(quick_out / "results.json"),
+              "--out", str(tmp_path / "cmp")])
+    assert r.returncode == 0, r.stderr
+    md = (tmp_path / "cmp" / "tables.md").read_text()
+    assert md.count("| Height | Tea. (Ours [") == 2  # Table I: both
+    rows = [line for line in md.splitlines() if "| 35 cm |" in line]
+    assert len(rows) == 1 and rows[0].startswith("| Ours [1: ")  # Table II: the full result only
+
+
 def _rollout_histories(ckpt_path, steps=40):
     cfg, agent, ckpt = dynawm.load_checkpoint(ckpt_path)
     c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
