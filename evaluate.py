@@ -900,6 +900,11 @@ def _paper_row(paper: dict, *keys):
     return node
 
 
+def _with_stairs(results_list: list) -> list:
+    """The results that hold the stairs grid, Table V and flat ground (all but --probe-only ones)."""
+    return [r for r in results_list if "success" in r]
+
+
 def tables_markdown(results_list: list, paper: dict) -> str:
     """Tables I and II in the paper's layout (mean ± std over runs), plus the collapse
     diagnostics, the Table V style scenes and motion quality per riser; the paper's published
@@ -950,7 +955,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                        f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
                        f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
 
-    full = [r for r in results_list if "success" in r]   # --probe-only results hold Table I only
+    full = _with_stairs(results_list)
     if not full:
         out.append("")
         return "\n".join(out)
@@ -1148,7 +1153,7 @@ def save_latents(path: str, probe_runs: list) -> None:
 def _plot_figures(out_dir: str, results_list: list) -> list:
     """The success, motion and spectrum figures into out_dir (success and motion only from results
     with a stairs grid, i.e. not --probe-only); returns the file names."""
-    full = [r for r in results_list if "success" in r]
+    full = _with_stairs(results_list)
     if full:
         plot_success(full, os.path.join(out_dir, "success_vs_riser.png"))
         plot_motion(full, os.path.join(out_dir, "motion_vs_riser.png"))
