@@ -1535,6 +1535,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.runs is not None and a.runs < 1 or a.agents is not None and a.agents < 1:
         p.error("--runs and --agents must be >= 1")
+    if a.probe_only and a.risers:
+        p.error("--risers sets Table II's stairs grid, which --probe-only does not run")
     a.max_time_s = 4.0 if a.quick else None
     a.runs = a.runs or (1 if a.quick else 5)
     a.agents = a.agents or (2 if a.quick else 150)

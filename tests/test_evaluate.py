@@ -312,6 +312,8 @@ def test_custom_risers_align_the_paper_columns(quick_out):
 def test_bad_risers_fail_with_one_line(trained_ckpt, tmp_path):
     r = _run(["evaluate.py", trained_ckpt, "--quick", "--risers", "0.04,abc", "--out", str(tmp_path / "o")])
     assert r.returncode == 2 and "--risers" in r.stderr and "Traceback" not in r.stderr
+    r = _run(["evaluate.py", trained_ckpt, "--probe-only", "--risers", "0.04", "--out", str(tmp_path / "o")])
+    assert r.returncode == 2 and "--probe-only does not run" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_scene_holds_heading_where_training_used_heading_commands():
