@@ -559,8 +559,9 @@ class WheelLeggedEnv:
         n_levels, n_types = self.terrain.origins.shape[:2]
         self.terrain_type = np.arange(N) % n_types
         # robots whose column is a stairs-up tile: where the stepping aids (stairs_air_time, stairs_clearance) pay
+        # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, README)
         stairs_up_cols = [c for c, t in enumerate(self.terrain.types) if t == "stairs_up"]
-        self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols)
+        self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols) | (self.terrain.mode == "stairs")
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0
         self.terrain_level = self.rng.integers(0, init_max + 1, N)
         self.env_origins = np.zeros((N, 3))
@@ -853,6 +854,9 @@ class WheelLeggedEnv:
                  for k, n in enumerate(self.reward_terms)}
         stats["length_s"] = float(length_s.mean())
         stats["terrain_level"] = float(self.terrain_level[ids].mean())
+        if self.terrain.mode == "stairs":   # fraction of its lane's flight the base had passed, 0..1
+            start, top = self.stairs_start_x[ids], self.stairs_top_x[ids]
+            stats["stairs_climbed"] = float(np.clip((self.base_pos[ids, 0] - start) / (top - start), 0, 1).mean())
         return stats
 
     def _update_curriculum(self, ids):

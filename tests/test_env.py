@@ -110,6 +110,18 @@ def test_stairs_clearance_pays_lifted_wheel_height_on_stairs_up_tiles():
     assert r[3] == 0.0 and r[[0, 1, 4, 5, 6]].tolist() == [0.0] * 5     # in contact / not a stairs-up tile
 
 
+def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed():
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_clearance=3.0"), lanes=[LANE])
+    e.reset()
+    assert e.on_stairs_up.all()                  # a stairs-practice stage: every lane climbs
+    # lane: first riser at run_up 2.0 m, top at 2.0 + 10 x 0.32 = 5.2 m; bases before, at 3.6 m (half) and past
+    e.base_pos[:, 0] = [1.0, 3.6, 7.0]
+    assert e._episode_stats(np.arange(3))["stairs_climbed"] == pytest.approx((0.0 + 0.5 + 1.0) / 3)
+    c = make_env(7)
+    c.reset()
+    assert "stairs_climbed" not in c._episode_stats(np.arange(7))   # curriculum: distance moves levels instead
+
+
 def test_wheel_air_time_counts_flight_and_touchdown():
     e = make_env(2, overrides=FLAT + ("env.randomization.enabled=false",))
     e.reset()
