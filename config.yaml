@@ -115,6 +115,9 @@ env:
     contact_force: 1.0        # N
     max_tilt: 0.8             # |g_xy| of projected gravity (0.8 = 53 deg)
     max_qvel: 1000.0          # rad/s or m/s; above this the simulation counts as unstable
+    stall_time_s: 0.0         # s; > 0 ends the episode of a robot told to drive whose base moved under
+                              # stall_distance in this long. Not in the paper (0 = off): stairs practice (README)
+    stall_distance: 0.2       # m
 
 algorithm:
   # Variant (§IV-B). train.py --method/--wm/--mt set these; cts/rma/robust need world_model off, momentum_target false.

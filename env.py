@@ -129,6 +129,8 @@ LEGACY_VALUES = {
     "env.rewards.air_time_min": CURRENT,      # unused when the aids weigh 0
     "env.rewards.air_time_max": CURRENT,
     "env.rewards.clearance_max": CURRENT,
+    "env.termination.stall_time_s": 0.0,      # no stall termination
+    "env.termination.stall_distance": CURRENT,
 }
 
 
@@ -575,6 +577,8 @@ class WheelLeggedEnv:
         self.wheel_contact = np.zeros((N, 2), bool)
         self.wheel_pos_w = np.zeros((N, 2, 3))      # m, wheel centres in the world frame
         self.wheel_air_time = np.zeros((N, 2))      # s each wheel has been off the ground, 0 in contact
+        self.stall_anchor = np.zeros((N, 2))        # m, base xy where the robot last moved stall_distance
+        self.stall_timer = np.zeros(N)              # s since then
         self.touchdown_air_time = np.zeros((N, 2))  # s of flight that ended at this step (0 if none)
         self.terrain_label = np.zeros(N)
 
@@ -637,6 +641,7 @@ class WheelLeggedEnv:
         self.commanded_distance += np.abs(self.commands[:, 0]) * self.dt
         self.touchdown_air_time = np.where(self.wheel_contact, self.wheel_air_time, 0.0)
         self.wheel_air_time = np.where(self.wheel_contact, 0.0, self.wheel_air_time + self.dt)
+        self._update_stall_timer()
 
         # rewards: each term times its weight and dt (reward per policy step = weighted rate x dt)
         terms = np.stack([getattr(self, f"_reward_{n}")() for n in self.reward_terms], 1)
@@ -846,7 +851,21 @@ class WheelLeggedEnv:
         t = self.cfg["termination"]
         contact = np.linalg.norm(self._cfrc[:, self.contact_bodies, 3:6], axis=2).max(1) > t["contact_force"]
         tilt = np.linalg.norm(self.projected_gravity[:, :2], axis=1) > t["max_tilt"]
-        return contact | tilt
+        stalled = self.stall_timer > t["stall_time_s"] if t["stall_time_s"] > 0 else False
+        return contact | tilt | stalled
+
+    def _update_stall_timer(self):
+        """Time since each robot's base last moved stall_distance while told to drive (|v_x^cmd| > 0.1 m/s).
+
+        Not in the paper (stall_time_s 0 = off): in a stairs-practice stage, stopping in front of a riser
+        keeps every reward but v_x tracking, and the policies learned to stop there rather than risk a
+        fall (README "Results"); ending the episode after a stall makes it cost what a fall costs.
+        """
+        dist = np.linalg.norm(self.base_pos[:, :2] - self.stall_anchor, axis=1)
+        moved = dist >= self.cfg["termination"]["stall_distance"]
+        restart = moved | (np.abs(self.commands[:, 0]) <= 0.1)
+        self.stall_anchor[restart] = self.base_pos[restart, :2]
+        self.stall_timer = np.where(restart, 0.0, self.stall_timer + self.dt)
 
     def _episode_stats(self, ids) -> dict:
         length_s = np.maximum(self.episode_step[ids], 1) * self.dt
@@ -970,6 +989,8 @@ class WheelLeggedEnv:
         self.last_joint_vel[ids] = 0.0
         self.last_base_vel_w[ids] = 0.0
         self.wheel_air_time[ids] = 0.0
+        self.stall_anchor[ids] = xy
+        self.stall_timer[ids] = 0.0
         self._resample_commands(ids)
 
     # ------------------------------------------------------------------------------------------
@@ -991,8 +1012,9 @@ class WheelLeggedEnv:
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
-                     "env_origins", "_expected_time", "wheel_air_time")
-    _STATE_ADDED_LATER = ("wheel_air_time",)   # absent from older checkpoints: starts from its reset value
+                     "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer")
+    # absent from older checkpoints: each starts from its reset value
+    _STATE_ADDED_LATER = ("wheel_air_time", "stall_anchor", "stall_timer")
     _SIM_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
 
     def state_dict(self) -> dict:

@@ -122,6 +122,30 @@ def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed()
     assert "stairs_climbed" not in c._episode_stats(np.arange(7))   # curriculum: distance moves levels instead
 
 
+def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
+    over = FLAT + ("env.randomization.enabled=false", "env.termination.stall_time_s=0.99",
+                   "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0")
+    e = make_env(2, overrides=over)
+    e.reset()
+    e.commands[:, 0] = [0.5, 0.05]             # robot 1 is below the 0.1 m/s gate: never a stall
+    e.step(np.zeros((2, 8), np.float32))
+    assert e.stall_timer.tolist() == [pytest.approx(0.02), 0.0]    # the gated robot's clock stays at 0
+    e.stall_timer[:] = 0.98                   # 0.98 s without moving; one more step (0.02 s) passes 0.99 s
+    e.stall_timer[1] = 0.0
+    _, _, done, info = e.step(np.zeros((2, 8), np.float32))
+    assert done.tolist() == [True, False] and not info["time_outs"].any()
+    assert e.stall_timer[0] == 0.0            # reset with the robot
+    # moving stall_distance restarts the clock from the new position
+    e.stall_timer[:] = 0.9
+    anchor = e.stall_anchor.copy()
+    e.base_pos[0, :2] = anchor[0] + [0.15, 0.15]    # 0.21 m away
+    e.commands[:, 0] = 0.5
+    e._update_stall_timer()
+    assert e.stall_timer.tolist() == [0.0, pytest.approx(0.92)]
+    assert e.stall_anchor[0] == pytest.approx(anchor[0] + 0.15) and e.stall_anchor[1] == pytest.approx(anchor[1])
+    assert make_env(1, overrides=FLAT).cfg["termination"]["stall_time_s"] == 0.0   # off by default (the paper)
+
+
 def test_wheel_air_time_counts_flight_and_touchdown():
     e = make_env(2, overrides=FLAT + ("env.randomization.enabled=false",))
     e.reset()
