@@ -109,6 +109,7 @@ env:
       hip_rate: 0.1
       stairs_air_time: 0.0    # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
       stairs_clearance: 0.0   # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
+      stall: 0.0              # x dt = reward per stall termination (termination.stall_time_s); not in Table III
   termination:
     contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank
                               # touches the nosing on every climb of a riser above ~12 cm (README "Choices")

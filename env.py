@@ -130,6 +130,7 @@ LEGACY_VALUES = {
     "env.rewards.air_time_max": CURRENT,
     "env.rewards.clearance_max": CURRENT,
     "env.termination.stall_time_s": 0.0,      # no stall termination
+    "env.rewards.scales.stall": 0.0,
     "env.termination.stall_distance": CURRENT,
 }
 
@@ -839,6 +840,15 @@ class WheelLeggedEnv:
         h = w[..., 2] - self.wheel_radius - self.terrain.height_at(w[..., 0], w[..., 1])
         lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
         return lifted.sum(1) * self._stepping_aid_on()
+
+    def _reward_stall(self):
+        # Not in Table III (weight 0 = the paper): 1 on the step a stall ends the episode (termination.stall_time_s),
+        # so weight x dt is the penalty of one stall (legged_gym's termination term, for stalls only). Without it
+        # a stall still pays stall_time_s of rewards before it ends, and a failed climb none.
+        t = self.cfg["termination"]
+        if t["stall_time_s"] <= 0:
+            return np.zeros(self.num_envs)
+        return (self.stall_timer > t["stall_time_s"]).astype(float)
 
     def _stepping_aid_on(self) -> np.ndarray:
         """Where the stepping aids pay: robots on stairs-up tiles told to drive (|v_x^cmd| > 0.1 m/s)."""

@@ -124,7 +124,8 @@ def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed()
 
 def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
     over = FLAT + ("env.randomization.enabled=false", "env.termination.stall_time_s=0.99",
-                   "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0")
+                   "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0",
+                   "env.rewards.scales.stall=-1500.0")
     e = make_env(2, overrides=over)
     e.reset()
     e.commands[:, 0] = [0.5, 0.05]             # robot 1 is below the 0.1 m/s gate: never a stall
@@ -134,6 +135,8 @@ def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
     e.stall_timer[1] = 0.0
     _, _, done, info = e.step(np.zeros((2, 8), np.float32))
     assert done.tolist() == [True, False] and not info["time_outs"].any()
+    # the stall term (weight -1500 here) paid robot 0 its penalty, -1500 x 0.02 s = -30, at that step
+    assert info["episode"]["rew_stall"] == pytest.approx(-30.0 / (2 * 0.02))   # per s of its 2-step episode
     assert e.stall_timer[0] == 0.0            # reset with the robot
     # moving stall_distance restarts the clock from the new position
     e.stall_timer[:] = 0.9
