@@ -342,3 +342,27 @@ def test_compare_labels_are_made_distinct_for_one_method():
     assert got == ["Ours [0: a @ 816]", "Ours [1: dynawm @ 600]", "CTS"]
     assert rows[0]["method_label"] == "Ours"      # the inputs are not changed
 
+
+
+SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
+    # README "Results": every shipped policy loads with today's code (env.LEGACY_VALUES fills newer keys)
+    path = os.path.join(ROOT, "checkpoints", name)
+    assert os.path.getsize(path) < 4e6
+    cfg, agent, ckpt = ev.load_agent(path)
+    assert "optimizer" not in ckpt and ckpt["iteration"] == 600
+    c = cfg["env"]
+    c["terrain"]["mode"] = "flat"
+    c["randomization"]["enabled"] = False
+    c["observation"]["noise"]["enabled"] = False
+    env = ev.make_env(c, 8, 0, ckpt)
+    act = ev.make_actor(agent, ev.choose_policy(agent, None))
+    obs = env.reset()
+    fell = np.zeros(8, bool)
+    for _ in range(100):          # 2 s; with zero actions all 8 tip over within 0.74 s
+        obs, _, done, info = env.step(act(obs))
+        fell |= done & ~info["time_outs"]
+    assert not fell.any()
