@@ -845,10 +845,7 @@ class WheelLeggedEnv:
         # Not in Table III (weight 0 = the paper): 1 on the step a stall ends the episode (termination.stall_time_s),
         # so weight x dt is the penalty of one stall (legged_gym's termination term, for stalls only). Without it
         # a stall still pays stall_time_s of rewards before it ends, and a failed climb none.
-        t = self.cfg["termination"]
-        if t["stall_time_s"] <= 0:
-            return np.zeros(self.num_envs)
-        return (self.stall_timer > t["stall_time_s"]).astype(float)
+        return self._stalled().astype(float)
 
     def _stepping_aid_on(self) -> np.ndarray:
         """Where the stepping aids pay: robots on stairs-up tiles told to drive (|v_x^cmd| > 0.1 m/s)."""
@@ -861,8 +858,12 @@ class WheelLeggedEnv:
         t = self.cfg["termination"]
         contact = np.linalg.norm(self._cfrc[:, self.contact_bodies, 3:6], axis=2).max(1) > t["contact_force"]
         tilt = np.linalg.norm(self.projected_gravity[:, :2], axis=1) > t["max_tilt"]
-        stalled = self.stall_timer > t["stall_time_s"] if t["stall_time_s"] > 0 else False
-        return contact | tilt | stalled
+        return contact | tilt | self._stalled()
+
+    def _stalled(self) -> np.ndarray:
+        """Robots whose stall ends their episode at this step (all False with stall_time_s 0, the paper)."""
+        t = self.cfg["termination"]["stall_time_s"]
+        return self.stall_timer > t if t > 0 else np.zeros(self.num_envs, bool)
 
     def _update_stall_timer(self):
         """Time since each robot's base last moved stall_distance while told to drive (|v_x^cmd| > 0.1 m/s).
@@ -871,6 +872,8 @@ class WheelLeggedEnv:
         keeps every reward but v_x tracking, and the policies learned to stop there rather than risk a
         fall (README "Results"); ending the episode after a stall makes it cost what a fall costs.
         """
+        if self.cfg["termination"]["stall_time_s"] <= 0:    # off (the paper): no per-step work
+            return
         dist = np.linalg.norm(self.base_pos[:, :2] - self.stall_anchor, axis=1)
         moved = dist >= self.cfg["termination"]["stall_distance"]
         restart = moved | (np.abs(self.commands[:, 0]) <= 0.1)
