@@ -94,6 +94,7 @@ env:
     air_time_min: 0.15        # s, stairs_air_time pays flight beyond this per touchdown
     air_time_max: 0.5         # s, ... and up to this
     clearance_max: 0.2        # m, stairs_clearance counts a lifted wheel's height up to this (top riser 0.18)
+    stepping_aids_where: stairs_up   # stairs_up (tiles; every lane in stairs mode) | everywhere (every tile: a stepping stage, README)
     scales:
       tracking_lin_vel: 7.0
       tracking_ang_vel: 4.0

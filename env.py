@@ -129,6 +129,7 @@ LEGACY_VALUES = {
     "env.rewards.air_time_min": CURRENT,      # unused when the aids weigh 0
     "env.rewards.air_time_max": CURRENT,
     "env.rewards.clearance_max": CURRENT,
+    "env.rewards.stepping_aids_where": "stairs_up",   # the aids paid on stairs-up tiles only
     "env.termination.stall_time_s": 0.0,      # no stall termination
     "env.rewards.scales.stall": 0.0,
     "env.termination.stall_distance": CURRENT,
@@ -562,9 +563,14 @@ class WheelLeggedEnv:
         n_levels, n_types = self.terrain.origins.shape[:2]
         self.terrain_type = np.arange(N) % n_types
         # robots whose column is a stairs-up tile: where the stepping aids (stairs_air_time, stairs_clearance) pay
-        # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, README)
+        # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, README);
+        # rewards.stepping_aids_where: everywhere pays them on every tile (a stepping stage, README)
         stairs_up_cols = [c for c, t in enumerate(self.terrain.types) if t == "stairs_up"]
         self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols) | (self.terrain.mode == "stairs")
+        where = cfg["rewards"]["stepping_aids_where"]
+        if where not in ("stairs_up", "everywhere"):
+            raise ConfigError(f"env.rewards.stepping_aids_where must be stairs_up or everywhere, got '{where}'")
+        self.aid_tiles = self.on_stairs_up | (where == "everywhere")
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0
         self.terrain_level = self.rng.integers(0, init_max + 1, N)
         self.env_origins = np.zeros((N, 3))
@@ -848,8 +854,9 @@ class WheelLeggedEnv:
         return self._stalled().astype(float)
 
     def _stepping_aid_on(self) -> np.ndarray:
-        """Where the stepping aids pay: robots on stairs-up tiles told to drive (|v_x^cmd| > 0.1 m/s)."""
-        return self.on_stairs_up & (np.abs(self.commands[:, 0]) > 0.1)
+        """Where the stepping aids pay: robots on their tiles (stairs-up, or all with stepping_aids_where:
+        everywhere) told to drive (|v_x^cmd| > 0.1 m/s)."""
+        return self.aid_tiles & (np.abs(self.commands[:, 0]) > 0.1)
 
     # ------------------------------------------------------------------------------------------
     # Termination, curriculum, resets

@@ -93,6 +93,17 @@ def test_stairs_air_time_pays_flight_on_stairs_up_tiles_only():
     assert e._reward_stairs_air_time() == pytest.approx(np.zeros(7))
 
 
+def test_stepping_aids_everywhere_pay_on_every_tile_and_a_bad_value_is_refused():
+    e = make_env(7, overrides=("env.rewards.scales.stairs_air_time=100.0", "env.rewards.stepping_aids_where=everywhere"))
+    e.reset()
+    e.commands[:, 0] = 0.5
+    e.commands[3, 0] = 0.05          # the command gate still holds
+    e.touchdown_air_time = np.tile([0.40, 0.70], (7, 1))     # 0.25 + 0.35 per robot, as above
+    assert e._reward_stairs_air_time() == pytest.approx([0.60, 0.60, 0.60, 0, 0.60, 0.60, 0.60])
+    with pytest.raises(E.ConfigError, match="stepping_aids_where"):
+        make_env(2, overrides=("env.rewards.stepping_aids_where=flat",))
+
+
 def test_stairs_clearance_pays_lifted_wheel_height_on_stairs_up_tiles():
     e = make_env(7, overrides=("env.rewards.scales.stairs_clearance=3.0",))
     e.reset()
