@@ -343,7 +343,6 @@ def test_compare_labels_are_made_distinct_for_one_method():
     assert rows[0]["method_label"] == "Ours"      # the inputs are not changed
 
 
-
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
 
 
