@@ -167,6 +167,8 @@ policy:
 runner:
   num_envs: 1024              # robots; the paper trains 4000 on a GPU (profile `paper`)
   iterations: 1500            # total iterations (--iterations); --resume continues up to this number
+  max_wall_min: null          # min of training wall time, summed over resumes (--max-minutes); when reached the
+                              # run saves last.pt and final.pt and stops, as at runner.iterations. null = no limit
   seed: 0                     # torch + env seed (--seed)
   device: auto                # auto = cuda if available, else cpu (--device)
   torch_threads: 0            # torch intra-op threads; 0 = torch's default (all cores). 1 on a busy machine
@@ -175,6 +177,9 @@ runner:
   pc_corr_interval: 25        # iterations between student/teacher PC-correlation logs (needs evaluate.py)
   pc_corr_samples: 4096       # rollout samples used for the PC-correlation
   profiles:                   # --profile NAME applies NAME's overrides before --set
+    flat:                     # flat ground only, 512 robots: balance and velocity tracking (README "Flat ground")
+      - env.terrain.mode=flat
+      - runner.num_envs=512
     paper:                    # the paper's setting (§IV): 4000 envs, 3000 teachers / 1000 students, CTS sizes
       - runner.num_envs=4000
       - algorithm.student_every=4

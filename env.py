@@ -133,6 +133,7 @@ LEGACY_VALUES = {
     "env.termination.stall_time_s": 0.0,      # no stall termination
     "env.rewards.scales.stall": 0.0,
     "env.termination.stall_distance": CURRENT,
+    "runner.max_wall_min": None,              # no wall-time limit
 }
 
 

@@ -47,6 +47,8 @@ def parse_args(argv):
     p.add_argument("--wm", choices=("res", "resnet", "mlp", "off"), help="world model (dynawm only)")
     p.add_argument("--mt", choices=("on", "off"), help="momentum target encoder (dynawm only)")
     p.add_argument("--iterations", type=int, help="total iterations (runner.iterations)")
+    p.add_argument("--max-minutes", type=float, metavar="MIN",
+                   help="stop and save after this much training wall time, summed over resumes (runner.max_wall_min)")
     p.add_argument("--num-envs", type=int, help="robots (runner.num_envs)")
     p.add_argument("--seed", type=int, help="runner.seed")
     p.add_argument("--device", help="cpu | cuda | auto (runner.device)")
@@ -76,6 +78,8 @@ def cli_overrides(args) -> list:
         out.append(f"algorithm.world_model='{args.wm}'")          # quoted: YAML reads a bare off as false
     if args.mt:
         out.append(f"algorithm.momentum_target={'true' if args.mt == 'on' else 'false'}")
+    if args.max_minutes is not None:                     # fixed-point: YAML reads 1e-05 as a string
+        out.append(f"runner.max_wall_min={args.max_minutes:.12f}")
     for flag, key in (("iterations", "runner.iterations"), ("num_envs", "runner.num_envs"),
                       ("seed", "runner.seed"), ("device", "runner.device")):
         if getattr(args, flag) is not None:
@@ -100,6 +104,9 @@ def resolve_config(args, ckpt=None) -> dict:
         profile = profiles[args.profile]
     cfg = apply_overrides(cfg, [*profile, *args.set, *cli_overrides(args)])
     dynawm.resolve_variant(cfg["algorithm"])            # fails early, naming the inconsistent key
+    limit = cfg["runner"]["max_wall_min"]
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or limit <= 0):
+        raise ConfigError(f"runner.max_wall_min must be a positive number of minutes or null, got {limit!r}")
     return cfg
 
 
@@ -342,10 +349,15 @@ class Run:
         # SIGTERM (a scheduler's or `timeout`'s stop) is treated like a first Ctrl-C
         old_handlers = {sig: signal.signal(sig, on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
         total, bar, buf, self.t_start = run["iterations"], None, None, time.time()
+        limit_s = None if run["max_wall_min"] is None else 60.0 * run["max_wall_min"]
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=total, initial=self.start, desc=self.variant, unit="it", dynamic_ncols=True)
         print(f"run folder: {self.dir}  ({self.variant}, {env.num_envs} robots, {self.device})", file=sys.stderr)
+        if limit_s is not None and self.wall_s() >= limit_s:
+            print(f"time limit: the checkpoint has {self.wall_s():.0f} s of training >= runner.max_wall_min "
+                  f"{run['max_wall_min']}; nothing to do (raise --max-minutes to continue)", file=sys.stderr)
+            return 0
         try:
             for it in range(self.start + 1, total + 1):
                 stats.reset_iteration()
@@ -370,11 +382,17 @@ class Run:
                     bar.update(1)
                     bar.set_postfix(reward=f"{np.mean(stats.recent):.2f}" if stats.recent else "-",
                                     terrain=f"{stats.terrain_level:.2f}", sps=f"{row['steps_per_s']:.0f}")
-                if it % run["save_interval"] == 0 or it == total or stop["requested"]:
+                out_of_time = limit_s is not None and row["wall_s"] >= limit_s
+                finished = it == total or out_of_time
+                if it % run["save_interval"] == 0 or finished or stop["requested"]:
                     ck = self.save(it, periodic=it % run["save_interval"] == 0)
                     plot_curves(self.metrics_path, os.path.join(self.dir, "curves.png"))
-                    if it == total:
+                    if finished:
                         dynawm.save_checkpoint(os.path.join(self.ckpt_dir, "final.pt"), dynawm.slim_checkpoint(ck))
+                if out_of_time and it < total:
+                    print(f"time limit: {row['wall_s']:.0f} s of training >= runner.max_wall_min "
+                          f"{run['max_wall_min']}; saved iteration {it} to {last} and final.pt", file=sys.stderr)
+                    return 0
                 if stop["requested"]:
                     print(f"interrupted: saved iteration {it} to {last}", file=sys.stderr)
                     return 0

@@ -171,6 +171,29 @@ def test_paper_profile_and_flags_resolve():
     assert dynawm.variant_name(cts) == "cts"
     with pytest.raises(train.ConfigError, match="unknown profile"):
         train.resolve_config(train.parse_args(["--profile", "nope"]))
+    flat = train.resolve_config(train.parse_args(["--profile", "flat", "--max-minutes", "30"]))
+    assert flat["env"]["terrain"]["mode"] == "flat" and flat["runner"]["num_envs"] == 512
+    assert flat["runner"]["max_wall_min"] == 30.0
+    for bad in ("-1", "0"):
+        with pytest.raises(train.ConfigError, match="runner.max_wall_min must be a positive number"):
+            train.resolve_config(train.parse_args(["--max-minutes", bad]))
+
+
+def test_time_limit_saves_a_final_checkpoint_and_stops(tmp_path, capsys):
+    d = str(tmp_path / "t")
+    # 1e-5 min = 0.6 ms: below one tiny iteration, so the run stops after its first iteration of 1000
+    assert main_in_process("--max-minutes", "1e-5", "--iterations", "1000", "--run-dir", d) == 0
+    assert "time limit:" in capsys.readouterr().err
+    last = os.path.join(d, "checkpoints", "last.pt")
+    ck = torch.load(last, weights_only=True)
+    assert ck["iteration"] == 1 and ck["wall_s"] >= 6e-4 and ck["config"]["runner"]["max_wall_min"] == 1e-5
+    assert torch.load(os.path.join(d, "checkpoints", "final.pt"), weights_only=True)["iteration"] == 1
+    assert [int(r["iteration"]) for r in rows(d)] == [1]
+    # a resume under the same limit has nothing left to do; a larger limit continues
+    assert main_in_process("--resume", last, "--iterations", "1000", "--run-dir", d) == 0
+    assert "nothing to do" in capsys.readouterr().err and len(rows(d)) == 1
+    assert main_in_process("--resume", last, "--max-minutes", "10", "--iterations", "2", "--run-dir", d) == 0
+    assert [int(r["iteration"]) for r in rows(d)] == [1, 2]
 
 
 def test_plot_overlays_runs_and_names_a_missing_one(tmp_path, capsys):
