@@ -95,6 +95,12 @@ env:
     air_time_max: 0.5         # s, ... and up to this
     clearance_max: 0.2        # m, stairs_clearance counts a lifted wheel's height up to this (top riser 0.18)
     stepping_aids_where: stairs_up   # stairs_up (tiles; every lane in stairs mode) | everywhere (every tile: a stepping stage, README)
+    hop_ref_zones: [0.2, 0.1, 0.04]   # m of riser_distance (wheel front to the riser ahead) where the reference hop's
+                              # crouch, extension and tuck begin; the tuck lasts until the wheel's centre is over the riser
+    hop_ref_knee: [1.6, 0.6, 2.2]     # rad, knee reference of the three zones (default pose 1.0)
+    hop_ref_sigma: 0.3        # rad, width of stairs_hop_ref's exp(-(q_knee - q_ref)^2 / sigma^2)
+    hop_ref_lookahead: 0.2    # m past a wheel's front searched for a riser
+    hop_ref_min_rise: 0.03    # m, a terrain rise this high above the ground under the wheel counts as a riser
     scales:
       tracking_lin_vel: 7.0
       tracking_ang_vel: 4.0
@@ -110,6 +116,7 @@ env:
       hip_rate: 0.1
       stairs_air_time: 0.0    # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
       stairs_clearance: 0.0   # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
+      stairs_hop_ref: 0.0     # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
       stall: 0.0              # x dt = reward per stall termination (termination.stall_time_s); not in Table III
   termination:
     contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank

@@ -34,6 +34,8 @@ LEG = np.array([0, 1, 2, 4, 5, 6])    # position-controlled joints
 WHEEL = np.array([3, 7])              # velocity-controlled joints
 LEFT_LEG, RIGHT_LEG = np.array([0, 1, 2]), np.array([4, 5, 6])
 HIP = np.array([1, 5])
+KNEE = np.array([2, 6])
+RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 SENSOR_NAMES = (["imu_gyro", "imu_acc", "imu_quat", "imu_vel"]
                 + [f"{j}_pos" for j in JOINT_NAMES] + [f"{j}_vel" for j in JOINT_NAMES]
                 + [f"{j}_tau" for j in JOINT_NAMES])
@@ -126,6 +128,12 @@ LEGACY_VALUES = {
     "env.terrain.stairs_geometry": "heightfield",   # training stairs tiles were height-field ramps
     "env.rewards.scales.stairs_air_time": 0.0,   # no stepping aid
     "env.rewards.scales.stairs_clearance": 0.0,
+    "env.rewards.scales.stairs_hop_ref": 0.0,   # no reference hop
+    "env.rewards.hop_ref_zones": CURRENT,     # unused when the aid weighs 0
+    "env.rewards.hop_ref_knee": CURRENT,
+    "env.rewards.hop_ref_sigma": CURRENT,
+    "env.rewards.hop_ref_lookahead": CURRENT,
+    "env.rewards.hop_ref_min_rise": CURRENT,
     "env.rewards.air_time_min": CURRENT,      # unused when the aids weigh 0
     "env.rewards.air_time_max": CURRENT,
     "env.rewards.clearance_max": CURRENT,
@@ -847,6 +855,34 @@ class WheelLeggedEnv:
         h = w[..., 2] - self.wheel_radius - self.terrain.height_at(w[..., 0], w[..., 1])
         lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
         return lifted.sum(1) * self._stepping_aid_on()
+
+    def _reward_stairs_hop_ref(self):
+        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): a reference hop for a box
+        # riser, as knee angles by the distance d from a wheel's front to the riser ahead of it (riser_distance):
+        # crouch, extend, then tuck until the wheel is over the riser. Each wheel in a zone earns
+        # exp(-((q_knee - q_ref) / hop_ref_sigma)^2) (0..2 per robot). Zones and angles come from a scripted
+        # hop over the shipped teacher that lands on 12 cm box treads (README "Results").
+        r = self.cfg["rewards"]
+        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
+        d0, d1, d2 = r["hop_ref_zones"]
+        k = np.asarray(r["hop_ref_knee"], dtype=float)
+        ref = np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), (d <= d2)], [k[0], k[1], k[2]], np.nan)
+        err = np.nan_to_num(self.joint_pos[:, KNEE] - ref, nan=np.inf)
+        return np.exp(-np.square(err / r["hop_ref_sigma"])).sum(1) * self._stepping_aid_on()
+
+    def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
+        """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point
+        ahead, within `lookahead`, that stands `min_rise` above the ground under the wheel's centre; the distance
+        turns negative while the wheel's front is over the riser, down to -radius when its centre is; inf where none."""
+        yaw = yaw_of(self.base_quat)
+        fwd = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[:, None, None, :]          # (N, 1, 1, 2)
+        w = self.wheel_pos_w[..., :2]                                                 # (N, 2, 2)
+        ground = self.terrain.height_at(w[..., 0], w[..., 1])                         # (N, 2)
+        ahead = np.arange(-self.wheel_radius, lookahead + 1e-9, RISER_SAMPLE)         # m past the wheel's front
+        pts = w[:, :, None, :] + (self.wheel_radius + ahead)[None, None, :, None] * fwd   # (N, 2, K, 2)
+        rise = self.terrain.height_at(pts[..., 0], pts[..., 1]) - ground[..., None] > min_rise
+        first = np.argmax(rise, axis=2)
+        return np.where(rise.any(axis=2), ahead[first], np.inf)
 
     def _reward_stall(self):
         # Not in Table III (weight 0 = the paper): 1 on the step a stall ends the episode (termination.stall_time_s),

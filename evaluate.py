@@ -583,6 +583,60 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
 
+def reference_hop_targets(d, zones, knee_ref, default_pos, leg_scale):
+    """The reference hop of env.rewards.hop_ref_* as leg actions: (on (N,), knee action (N,), hip action (N,)).
+
+    `d` (N,) m from the leading wheel's front to the riser ahead (env.riser_distance); zone 0 (crouch) is
+    zones[1] < d <= zones[0], 1 (extension) zones[2] < d <= zones[1], 2 (tuck) d <= zones[2]. The knee goes to
+    knee_ref[zone] and the hip to -knee / 2, which keeps the wheel under the hip (both links 0.22 m)."""
+    d0, d1, d2 = zones
+    zone = np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [0, 1, 2], -1)
+    on = zone >= 0
+    q_knee = np.asarray(knee_ref, dtype=float)[np.maximum(zone, 0)]
+    knee_a = (q_knee - default_pos[2]) / leg_scale
+    hip_a = (-q_knee / 2 - default_pos[1]) / leg_scale
+    return on, knee_a, hip_a
+
+
+def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per_lane: int, seed: int,
+                      noise=False, overrides=(), tread=0.32, num_steps=6, command_vx=0.4, episode_s=14.0) -> dict:
+    """Play the config's reference hop over the teacher on box stairs, one lane per riser: the teacher drives
+    (wheels, abad) and the hips and knees follow reference_hop_targets near each riser. A check that the
+    stairs_hop_ref aid rewards a motion that climbs at all; not a policy. Per robot, over its first episode:
+    lane, the highest tread reached with both wheels on it (0..num_steps), and whether it fell."""
+    lanes = [_lane(tread, h, num_steps) for h in risers]
+    c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides)
+    n = len(lanes) * agents_per_lane
+    env = make_env(c, n, seed, ckpt)
+    act = make_actor(agent, choose_policy(agent, "teacher"))
+    rw, ctl = env.cfg["rewards"], c["control"]
+    default = np.asarray(ctl["default_joint_pos"], dtype=float)
+    lane = np.arange(n) % len(lanes)
+    riser = np.asarray(risers, dtype=float)[lane]
+    first_riser = np.broadcast_to(env.stairs_start_x, (n,))
+    reached, fell, alive = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool)
+    obs = env.reset()
+    for _ in range(int(episode_s / env.dt) - 1):
+        a = act(obs)
+        d = env.riser_distance(rw["hop_ref_lookahead"], rw["hop_ref_min_rise"]).min(1)   # the leading wheel
+        on, knee_a, hip_a = reference_hop_targets(d, rw["hop_ref_zones"], rw["hop_ref_knee"], default,
+                                                  ctl["leg_action_scale"])
+        for knee, hip in ((2, 1), (6, 5)):
+            a[on, knee], a[on, hip] = knee_a[on], hip_a[on]
+        obs, _, done, info = env.step(a)
+        fell |= alive & done & ~info["time_outs"]
+        alive &= ~done
+        # a tread k is reached when both wheels' bottoms stand at k risers (+-2 cm) past its riser
+        h = env.wheel_pos_w[:, :, 2] - env.wheel_radius
+        k = np.clip(np.round(h / riser[:, None]).min(1), 0, num_steps).astype(np.int64)
+        past = env.wheel_pos_w[:, :, 0].min(1) > first_riser + (k - 1) * tread
+        level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
+        reached = np.where(alive & past & level, np.maximum(reached, k), reached)
+    return {"lane": lane, "riser": riser, "treads": reached, "fell": fell, "num_steps": num_steps,
+            "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
+            "knee": list(rw["hop_ref_knee"])}
+
+
 def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
              randomize=False, overrides=(), max_time_s=None) -> dict:
     """Flat-ground command tracking: each robot's first episode under the training command ranges.
@@ -1492,6 +1546,35 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
     return res
 
 
+def reference_hop_report(a, log) -> dict:
+    """--reference-hop: run_reference_hop for the checkpoint, a table on stdout, reference_hop.json in --out."""
+    cfg, agent, ckpt = load_agent(a.checkpoint)
+    risers = a.risers or [0.12]
+    agents = a.agents_given or 16
+    res = run_reference_hop(agent, ckpt, cfg["env"], risers, agents, a.seed, noise=a.noise, overrides=a.set)
+    rows = []
+    for i, h in enumerate(risers):
+        sel = res["lane"] == i
+        t = res["treads"][sel]
+        rows.append({"riser_m": h, "robots": int(sel.sum()), "mean_treads": float(t.mean()),
+                     "reached_first": float(np.mean(t >= 1)), "reached_top": float(np.mean(t == res["num_steps"])),
+                     "fell": float(np.mean(res["fell"][sel]))})
+    print(f"reference hop (zones {res['zones']} m, knee {res['knee']} rad) over the teacher of "
+          f"{a.checkpoint}; {res['tread']} m treads, {res['num_steps']} steps, v_x {res['command_vx']} m/s, "
+          f"noise {'on' if a.noise else 'off'}")
+    print("| riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['riser_m']:.2f} | {r['robots']} | {r['mean_treads']:.2f} | {100 * r['reached_first']:.0f} % | "
+              f"{100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % |")
+    out = a.out or _default_out(a.checkpoint)
+    os.makedirs(out, exist_ok=True)
+    write_json(os.path.join(out, "reference_hop.json"), {"rows": rows, "zones": res["zones"], "knee": res["knee"],
+                                                         "noise": bool(a.noise)})
+    log(f"wrote {out}/reference_hop.json")
+    return {"rows": rows}
+
+
 def _riser_list(text: str) -> list:
     """argparse type of --risers: comma-separated positive heights in metres."""
     try:
@@ -1532,6 +1615,9 @@ def main(argv=None) -> int:
     p.add_argument("--view", action="store_true", help="open the interactive MuJoCo viewer")
     p.add_argument("--compare", nargs="+", metavar="CKPT",
                    help="evaluate several checkpoints (or read their results.json) into one table")
+    p.add_argument("--reference-hop", action="store_true",
+                   help="only play the config's reference hop (env.rewards.hop_ref_*) over the teacher on box "
+                        "stairs (--risers, default 0.12; 32 cm treads, 6 steps) and report the treads reached")
     a = p.parse_args(argv)
     if a.runs is not None and a.runs < 1 or a.agents is not None and a.agents < 1:
         p.error("--runs and --agents must be >= 1")
@@ -1539,6 +1625,9 @@ def main(argv=None) -> int:
         p.error("--risers sets Table II's stairs grid, which --probe-only does not run")
     a.max_time_s = 4.0 if a.quick else None
     a.runs = a.runs or (1 if a.quick else 5)
+    if a.reference_hop and (a.policy == "student" or a.probe_only or a.compare):
+        p.error("--reference-hop plays over the teacher alone; it takes no --policy student, --probe-only or --compare")
+    a.agents_given = a.agents
     a.agents = a.agents or (2 if a.quick else 150)
     if a.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import
@@ -1561,6 +1650,9 @@ def main(argv=None) -> int:
         if not a.checkpoint:
             p.error("a checkpoint is required (or --compare CKPT ...)")
         actions = False
+        if a.reference_hop:
+            reference_hop_report(a, log)
+            actions = True
         if a.export:
             export_policy(a.checkpoint, a.export, log)
             actions = True

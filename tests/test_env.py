@@ -133,6 +133,35 @@ def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed()
     assert "stairs_climbed" not in c._episode_stats(np.arange(7))   # curriculum: distance moves levels instead
 
 
+def test_riser_distance_and_the_reference_hop_on_a_box_lane():
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_hop_ref=2.0"), lanes=[LANE])
+    e.reset()
+    e.commands[:, 0] = 0.5
+    e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]                 # heading +x, up the lane
+    y = e.base_pos[:, 1].copy()
+    r = e.wheel_radius
+    # first riser (0.16 m) at x = run_up = 2.0 m. Robot 0: left wheel's front 0.10 m before it; right wheel's
+    # centre 0.05 m before it (front 0.077 m over the riser). Robot 1 far back, robot 2 on the first tread.
+    e.wheel_pos_w[0] = [[2.0 - r - 0.10, y[0] + 0.14, r], [2.0 - 0.05, y[0] - 0.14, r + 0.02]]
+    e.wheel_pos_w[1] = [[1.0, y[1] + 0.14, r], [1.0, y[1] - 0.14, r]]
+    e.wheel_pos_w[2] = [[2.1, y[2] + 0.14, 0.16 + r], [2.1, y[2] - 0.14, 0.16 + r]]
+    d = e.riser_distance(0.2, 0.03)
+    # the 1 cm height map puts the riser face within one sample (0.01 m) past x = 2.0
+    assert 0.10 - 1e-9 <= d[0, 0] <= 0.11 + 1e-9 and -0.077 - 1e-9 <= d[0, 1] <= -0.067 + 1e-9
+    assert np.isinf(d[1]).all()                            # no riser within 0.2 m
+    # on the tread the ground is 0.16 m: the next riser (0.32 m) is 2.32 - 2.1 - r = 0.093 m ahead
+    assert ((0.093 - 1e-9 <= d[2]) & (d[2] <= 0.103 + 1e-9)).all()
+    e.wheel_pos_w[2, :, 0] = 1.0                         # robot 2 back on the run-up: no riser, no aid
+    # zones [0.2, 0.1, 0.04]: d 0.10-0.11 is the extension (q_ref 0.6, at d <= 0.1) or the crouch (1.6);
+    # place the left wheel at 0.15 (crouch, q_ref 1.6) to stay clear of the edge. Right: tuck, q_ref 2.2.
+    e.wheel_pos_w[0, 0, 0] = 2.0 - r - 0.15
+    e.joint_pos[:, 2] = 1.6 - 0.15                       # knee_L 0.15 rad short of the crouch reference
+    e.joint_pos[:, 6] = 2.2                              # knee_R on the tuck reference
+    assert e._reward_stairs_hop_ref() == pytest.approx([1.0 + math.exp(-0.25), 0.0, 0.0])
+    e.commands[0, 0] = 0.05                              # not told to drive: no aid
+    assert e._reward_stairs_hop_ref()[0] == 0.0
+
+
 def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
     over = FLAT + ("env.randomization.enabled=false", "env.termination.stall_time_s=0.99",
                    "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0",

@@ -365,3 +365,31 @@ def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
         obs, _, done, info = env.step(act(obs))
         fell |= done & ~info["time_outs"]
     assert not fell.any()
+
+
+def test_reference_hop_targets_by_zone():
+    # zones [0.2, 0.1, 0.04] m, knee [1.6, 0.6, 2.2] rad, default knee 1.0 / hip -0.5, 0.25 rad per action unit
+    d = np.array([0.25, 0.15, 0.07, 0.0, -0.2, np.inf])
+    default = np.array([0.0, -0.5, 1.0, 0.0, 0.0, -0.5, 1.0, 0.0])
+    on, knee_a, hip_a = ev.reference_hop_targets(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2], default, 0.25)
+    assert on.tolist() == [False, True, True, True, True, False]
+    # knee (q_ref - 1.0) / 0.25; hip (-q_ref / 2 + 0.5) / 0.25
+    assert knee_a[on] == pytest.approx([2.4, -1.6, 4.8, 4.8])
+    assert hip_a[on] == pytest.approx([-1.2, 0.8, -2.4, -2.4])
+
+
+def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
+    # the shipped teacher alone stops at a 12 cm box riser (README); with the reference hop its two robots
+    # (noise off: alike) land on a tread. Zones below -1 m switch the reference off.
+    ckpt = os.path.join(ROOT, "checkpoints", "dynawm.pt")
+    base = ["evaluate.py", ckpt, "--reference-hop", "--agents", "2", "--risers", "0.12", "--set", "env.sim.nthread=1"]
+    rows = {}
+    for name, extra in (("on", []), ("off", ["--set", "env.rewards.hop_ref_zones=[-1.0,-1.0,-1.0]"])):
+        r = _run([*base, *extra, "--out", str(tmp_path / name)])
+        assert r.returncode == 0, r.stderr[-2000:]
+        rows[name] = json.loads((tmp_path / name / "reference_hop.json").read_text())["rows"][0]
+        assert rows[name]["riser_m"] == 0.12 and rows[name]["robots"] == 2
+    assert rows["off"]["mean_treads"] == 0.0 and rows["off"]["fell"] == 0.0
+    assert rows["on"]["reached_first"] == 1.0
+    r = _run([*base, "--policy", "student"])
+    assert r.returncode == 2 and "--reference-hop plays over the teacher alone" in r.stderr
