@@ -380,8 +380,11 @@ class Run:
                 self.log.write(row)
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(reward=f"{np.mean(stats.recent):.2f}" if stats.recent else "-",
-                                    terrain=f"{stats.terrain_level:.2f}", sps=f"{row['steps_per_s']:.0f}")
+                    post = {"reward": f"{np.mean(stats.recent):.2f}" if stats.recent else "-",
+                            "terrain": f"{stats.terrain_level:.2f}", "sps": f"{row['steps_per_s']:.0f}"}
+                    if limit_s is not None:                 # the bar's ETA counts iterations; this, the time limit
+                        post["limit_in"] = f"{max(0.0, limit_s - row['wall_s']) / 60:.1f}min"
+                    bar.set_postfix(post)
                 out_of_time = limit_s is not None and row["wall_s"] >= limit_s
                 finished = it == total or out_of_time
                 if it % run["save_interval"] == 0 or finished or stop["requested"]:
