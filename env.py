@@ -145,6 +145,14 @@ LEGACY_VALUES = {
 }
 
 
+def hop_reference(d: np.ndarray, zones, knee) -> np.ndarray:
+    """Knee reference (rad) of the reference hop (rewards.hop_ref_*) at riser distances `d` (m, any shape):
+    knee[0] (crouch) for zones[0] >= d > zones[1], knee[1] (extension) for zones[1] >= d > zones[2], knee[2]
+    (tuck) for d <= zones[2]; NaN outside the zones (no riser ahead, or too far)."""
+    d0, d1, d2 = zones
+    return np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [float(k) for k in knee], np.nan)
+
+
 def upgrade_config(cfg: dict) -> tuple:
     """(config with LEGACY_VALUES filled in where missing, the dotted keys filled); ConfigError for any other
     key of config.yaml that the config lacks (a config from an incompatible version)."""
@@ -864,11 +872,10 @@ class WheelLeggedEnv:
         # hop over the shipped teacher that lands on 12 cm box treads (README "Results").
         r = self.cfg["rewards"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
-        d0, d1, d2 = r["hop_ref_zones"]
-        k = np.asarray(r["hop_ref_knee"], dtype=float)
-        ref = np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), (d <= d2)], [k[0], k[1], k[2]], np.nan)
-        err = np.nan_to_num(self.joint_pos[:, KNEE] - ref, nan=np.inf)
-        return np.exp(-np.square(err / r["hop_ref_sigma"])).sum(1) * self._stepping_aid_on()
+        ref = hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"])
+        in_zone = ~np.isnan(ref)
+        err = np.where(in_zone, self.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
+        return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
 
     def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
         """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point

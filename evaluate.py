@@ -586,13 +586,13 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
 def reference_hop_targets(d, zones, knee_ref, default_pos, leg_scale):
     """The reference hop of env.rewards.hop_ref_* as leg actions: (on (N,), knee action (N,), hip action (N,)).
 
-    `d` (N,) m from the leading wheel's front to the riser ahead (env.riser_distance); zone 0 (crouch) is
-    zones[1] < d <= zones[0], 1 (extension) zones[2] < d <= zones[1], 2 (tuck) d <= zones[2]. The knee goes to
-    knee_ref[zone] and the hip to -knee / 2, which keeps the wheel under the hip (both links 0.22 m)."""
-    d0, d1, d2 = zones
-    zone = np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [0, 1, 2], -1)
-    on = zone >= 0
-    q_knee = np.asarray(knee_ref, dtype=float)[np.maximum(zone, 0)]
+    `d` (N,) m from the leading wheel's front to the riser ahead (env.riser_distance); the knee goes to
+    env.hop_reference's angle for d and the hip to -knee / 2, which keeps the wheel under the hip (both links
+    0.22 m). Outside the zones `on` is False (the policy's own action stays)."""
+    import env as envmod
+    q_knee = envmod.hop_reference(np.asarray(d, dtype=float), zones, knee_ref)
+    on = ~np.isnan(q_knee)
+    q_knee = np.nan_to_num(q_knee)
     knee_a = (q_knee - default_pos[2]) / leg_scale
     hip_a = (-q_knee / 2 - default_pos[1]) / leg_scale
     return on, knee_a, hip_a
@@ -618,7 +618,8 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     obs = env.reset()
     for _ in range(int(episode_s / env.dt) - 1):
         a = act(obs)
-        d = env.riser_distance(rw["hop_ref_lookahead"], rw["hop_ref_min_rise"]).min(1)   # the leading wheel
+        # both legs follow the leading wheel, a symmetric hop (the aid scores each wheel by its own distance)
+        d = env.riser_distance(rw["hop_ref_lookahead"], rw["hop_ref_min_rise"]).min(1)
         on, knee_a, hip_a = reference_hop_targets(d, rw["hop_ref_zones"], rw["hop_ref_knee"], default,
                                                   ctl["leg_action_scale"])
         for knee, hip in ((2, 1), (6, 5)):
