@@ -877,6 +877,19 @@ class WheelLeggedEnv:
         err = np.where(in_zone, self.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
         return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
 
+    def hop_ref_actions(self) -> np.ndarray:
+        """(N, 8) actions of the reference hop (rewards.hop_ref_*) where the stepping aids are on: both knees at
+        hop_reference of the leading wheel's riser distance (a symmetric hop), both hips at -knee / 2, which keeps
+        the wheel under the hip (both links 0.22 m); NaN elsewhere, and always for abad and wheels."""
+        r, scale = self.cfg["rewards"], self.cfg["control"]["leg_action_scale"]
+        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
+        q = np.where(self._stepping_aid_on(), hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
+        out = np.full((self.num_envs, 8), np.nan)
+        for knee, hip in zip(KNEE, HIP):
+            out[:, knee] = (q - self.default_joint_pos[knee]) / scale
+            out[:, hip] = (-q / 2 - self.default_joint_pos[hip]) / scale
+        return out
+
     def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
         """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point
         ahead, within `lookahead`, that stands `min_rise` above the ground under the wheel's centre; the distance

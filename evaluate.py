@@ -583,25 +583,10 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
 
-def reference_hop_targets(d, zones, knee_ref, default_pos, leg_scale):
-    """The reference hop of env.rewards.hop_ref_* as leg actions: (on (N,), knee action (N,), hip action (N,)).
-
-    `d` (N,) m from the leading wheel's front to the riser ahead (env.riser_distance); the knee goes to
-    env.hop_reference's angle for d and the hip to -knee / 2, which keeps the wheel under the hip (both links
-    0.22 m). Outside the zones `on` is False (the policy's own action stays)."""
-    import env as envmod
-    q_knee = envmod.hop_reference(np.asarray(d, dtype=float), zones, knee_ref)
-    on = ~np.isnan(q_knee)
-    q_knee = np.nan_to_num(q_knee)
-    knee_a = (q_knee - default_pos[2]) / leg_scale
-    hip_a = (-q_knee / 2 - default_pos[1]) / leg_scale
-    return on, knee_a, hip_a
-
-
 def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per_lane: int, seed: int,
                       noise=False, overrides=(), tread=0.32, num_steps=6, command_vx=0.4, episode_s=14.0) -> dict:
     """Play the config's reference hop over the teacher on box stairs, one lane per riser: the teacher drives
-    (wheels, abad) and the hips and knees follow reference_hop_targets near each riser. A check that the
+    (wheels, abad) and the hips and knees follow env.hop_ref_actions near each riser. A check that the
     stairs_hop_ref aid rewards a motion that climbs at all; not a policy. Per robot, over its first episode:
     lane, the highest tread reached with both wheels on it (0..num_steps), and whether it fell."""
     lanes = [_lane(tread, h, num_steps) for h in risers]
@@ -609,21 +594,15 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     n = len(lanes) * agents_per_lane
     env = make_env(c, n, seed, ckpt)
     act = make_actor(agent, choose_policy(agent, "teacher"))
-    rw, ctl = env.cfg["rewards"], c["control"]
-    default = np.asarray(ctl["default_joint_pos"], dtype=float)
+    rw = env.cfg["rewards"]
     lane = np.arange(n) % len(lanes)
     riser = np.asarray(risers, dtype=float)[lane]
     first_riser = np.broadcast_to(env.stairs_start_x, (n,))
     reached, fell, alive = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool)
     obs = env.reset()
     for _ in range(int(episode_s / env.dt) - 1):
-        a = act(obs)
-        # both legs follow the leading wheel, a symmetric hop (the aid scores each wheel by its own distance)
-        d = env.riser_distance(rw["hop_ref_lookahead"], rw["hop_ref_min_rise"]).min(1)
-        on, knee_a, hip_a = reference_hop_targets(d, rw["hop_ref_zones"], rw["hop_ref_knee"], default,
-                                                  ctl["leg_action_scale"])
-        for knee, hip in ((2, 1), (6, 5)):
-            a[on, knee], a[on, hip] = knee_a[on], hip_a[on]
+        ref = env.hop_ref_actions()                      # NaN outside the zones: the teacher's action stays
+        a = np.where(np.isnan(ref), act(obs), ref).astype(np.float32)
         obs, _, done, info = env.step(a)
         fell |= alive & done & ~info["time_outs"]
         alive &= ~done

@@ -162,6 +162,28 @@ def test_riser_distance_and_the_reference_hop_on_a_box_lane():
     assert e._reward_stairs_hop_ref()[0] == 0.0
 
 
+def test_hop_reference_zones_and_actions():
+    # zones [0.2, 0.1, 0.04] m, knee [1.6, 0.6, 2.2] rad
+    d = np.array([0.25, 0.15, 0.07, 0.0, -0.2, np.inf])
+    q = E.hop_reference(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2])
+    assert np.isnan(q[[0, 5]]).all() and q[1:5].tolist() == [1.6, 0.6, 2.2, 2.2]
+    # as actions: default knee 1.0 / hip -0.5, 0.25 rad per unit; knee (q - 1) / 0.25, hip (-q / 2 + 0.5) / 0.25
+    e = make_env(2, overrides=("env.terrain.mode=stairs",), lanes=[LANE])
+    e.reset()
+    e.commands[:, 0] = 0.5
+    e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]
+    y, r = e.base_pos[:, 1].copy(), e.wheel_radius
+    # robot 0: left wheel's front 0.15 m before the first riser (x = 2.0 m), right 0.30 m; robot 1 far back
+    e.wheel_pos_w[0] = [[2.0 - r - 0.15, y[0] + 0.14, r], [2.0 - r - 0.30, y[0] - 0.14, r]]
+    e.wheel_pos_w[1] = [[1.0, y[1] + 0.14, r], [1.0, y[1] - 0.14, r]]
+    a = e.hop_ref_actions()
+    # the leading (left) wheel sets both legs: crouch, knee 1.6
+    assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-1.2, -1.2])
+    assert np.isnan(a[0, [0, 3, 4, 7]]).all() and np.isnan(a[1]).all()
+    e.commands[0, 0] = 0.0                               # not told to drive: no reference
+    assert np.isnan(e.hop_ref_actions()[0]).all()
+
+
 def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
     over = FLAT + ("env.randomization.enabled=false", "env.termination.stall_time_s=0.99",
                    "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0",

@@ -367,17 +367,6 @@ def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
     assert not fell.any()
 
 
-def test_reference_hop_targets_by_zone():
-    # zones [0.2, 0.1, 0.04] m, knee [1.6, 0.6, 2.2] rad, default knee 1.0 / hip -0.5, 0.25 rad per action unit
-    d = np.array([0.25, 0.15, 0.07, 0.0, -0.2, np.inf])
-    default = np.array([0.0, -0.5, 1.0, 0.0, 0.0, -0.5, 1.0, 0.0])
-    on, knee_a, hip_a = ev.reference_hop_targets(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2], default, 0.25)
-    assert on.tolist() == [False, True, True, True, True, False]
-    # knee (q_ref - 1.0) / 0.25; hip (-q_ref / 2 + 0.5) / 0.25
-    assert knee_a[on] == pytest.approx([2.4, -1.6, 4.8, 4.8])
-    assert hip_a[on] == pytest.approx([-1.2, 0.8, -2.4, -2.4])
-
-
 def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
     # the shipped teacher alone stops at a 12 cm box riser (README); with the reference hop its two robots
     # (noise off: alike) land on a tread. Zones below -1 m switch the reference off.
