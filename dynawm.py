@@ -207,6 +207,14 @@ def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
     return out
 
 
+def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Mean of (mean - ref)^2 over the entries where the reference is defined (not NaN); 0 where none is.
+    Not in the paper: a behaviour-cloning pull toward env.hop_ref_actions (algorithm.hop_bc_coef)."""
+    valid = ~torch.isnan(ref)
+    gap = torch.where(valid, mean - torch.nan_to_num(ref), torch.zeros_like(mean))
+    return gap.square().sum() / valid.sum().clamp(min=1)
+
+
 @torch.no_grad()
 def ema_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """Eq. 8: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (Alg. 1 prints "(1 − τθˢ)"; eq. 8 is the intended form)."""
@@ -232,6 +240,7 @@ class Rollout:
         self.timeout_values = z(T, N)                # V(s_final) at time-out steps, else 0
         self.last_values = z(N)
         self.log_std = z(num_actions)                # std is state independent and fixed during collection
+        self.ref_actions = None                      # (T, N, A) reference-hop actions, NaN where none (hop_bc_coef)
         self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
 
 
@@ -288,6 +297,8 @@ class DynaWM:
         """
         ag, T, N = self.agent, self.alg["num_steps"], env.num_envs
         buf = buf or Rollout(ag, T, N, env.num_actions, self.device)
+        if self.alg["hop_bc_coef"] and buf.ref_actions is None:
+            buf.ref_actions = torch.full((T, N, env.num_actions), float("nan"), device=self.device)
         log_std = ag.actor.log_std.detach()
         buf.log_std.copy_(log_std)
         buf.timeout_values.zero_()                       # only time-out entries are written below
@@ -311,6 +322,8 @@ class DynaWM:
             if buf.priv is not None:
                 buf.priv[t] = s_n
             buf.terrain_label[t] = env.terrain_label
+            if buf.ref_actions is not None:              # the reference for the state this action is taken in
+                buf.ref_actions[t] = self._to(env.hop_ref_actions()).float()
             obs, reward, done, info = env.step(action.cpu().numpy())
             buf.rewards[t], buf.dones[t] = self._to(reward), self._to(done).float()
             final = self._to(info["final_privileged"])
@@ -376,6 +389,7 @@ class DynaWM:
         flat = lambda x: None if x is None else x.reshape(T * N, *x.shape[2:])
         b_obs, b_hist, b_priv, b_next_priv = flat(buf.obs), flat(buf.hist), flat(buf.priv), flat(buf.next_priv)
         b_actions, b_mean, b_log_prob = flat(buf.actions), flat(buf.mean), flat(buf.log_prob)
+        b_ref = flat(buf.ref_actions)
         b_returns, b_adv = flat(b_returns), flat(b_adv)
         b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)        # joint normalization of both groups (CTS)
         b_wm_valid = flat(buf.dones) == 0                            # s_{t+1} of a reset robot is not its successor
@@ -427,7 +441,12 @@ class DynaWM:
                     kl = (log_std - buf.log_std + (old_std.square() + (b_mean[mb] - mb_mean).square())
                           / (2 * new_std.square()) - 0.5).sum(-1).mean().item()
                 self._adapt_lr(kl)
-                self._step("ppo", "loss_ppo", L_ppo - alg["entropy_coef"] * entropy)
+                loss = L_ppo - alg["entropy_coef"] * entropy
+                if b_ref is not None:    # not in the paper: imitate the reference hop where it is defined
+                    L_hop_bc = hop_bc_loss(mb_mean, b_ref[mb])
+                    loss = loss + alg["hop_bc_coef"] * L_hop_bc
+                    logs["loss_hop_bc"].append(L_hop_bc.item())
+                self._step("ppo", "loss_ppo", loss)
                 logs["loss_ppo_t"].append(L_ppo_t.item())
                 logs["entropy"].append(entropy.item())
                 logs["approx_kl"].append(kl)

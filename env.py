@@ -142,6 +142,7 @@ LEGACY_VALUES = {
     "env.rewards.scales.stall": 0.0,
     "env.termination.stall_distance": CURRENT,
     "runner.max_wall_min": None,              # no wall-time limit
+    "algorithm.hop_bc_coef": 0.0,             # no reference-hop imitation
 }
 
 

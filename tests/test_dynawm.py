@@ -49,6 +49,12 @@ class FakeEnv:
     def reset(self):
         return self._obs()
 
+    def hop_ref_actions(self):
+        # a reference for robot 3's (a teacher's) first action only; NaN (none) elsewhere
+        ref = np.full((self.num_envs, A), np.nan)
+        ref[3, 0] = 2.0
+        return ref
+
     def step(self, actions):
         assert actions.shape == (self.num_envs, A) and actions.dtype == np.float32
         done = np.zeros(self.num_envs, bool)
@@ -335,3 +341,38 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
     torch.save(bad, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="does not match its config"):
         D.load_checkpoint(str(tmp_path / "bad.pt"))
+
+
+def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
+    mean = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    ref = torch.tensor([[float("nan"), 1.0], [float("nan"), 6.0]])
+    assert D.hop_bc_loss(mean, ref).item() == pytest.approx(((2 - 1) ** 2 + (4 - 6) ** 2) / 2)
+    assert D.hop_bc_loss(mean, torch.full_like(mean, float("nan"))).item() == 0.0
+    # off by default: no reference is stored or logged
+    cfg, ag, tr = make(8)
+    buf = _rollout(tr, FakeEnv())
+    assert buf.ref_actions is None and "loss_hop_bc" not in tr.update(buf)
+    # on, and strong: the update pulls robot 3's first mean action toward the reference 2.0, which the same
+    # update without it (coefficient 0, same seed and rollout) does not
+    moved = {}
+    for coef in (100.0, 0.0):
+        cfg, ag, tr = make(8, f"algorithm.hop_bc_coef={coef}", "algorithm.desired_kl=null",
+                           "algorithm.entropy_coef=0.0", "algorithm.lr_ppo=0.01")
+        env = FakeEnv()
+        buf, _ = tr.collect(env, env.reset(), rollout_with_refs(ag, tr, env))
+        assert torch.isnan(buf.ref_actions[:, [0, 1, 2, 4, 5, 6, 7]]).all() and (buf.ref_actions[:, 3, 0] == 2.0).all()
+        with torch.no_grad():
+            before = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])[:, 0]
+        logs = tr.update(buf)
+        with torch.no_grad():
+            after = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])[:, 0]
+        assert logs["loss_hop_bc"] > 0.0                  # logged whenever references are stored
+        moved[coef] = (after - before).mean().item()
+    assert moved[100.0] > 0.1 and abs(moved[0.0]) < 0.5 * moved[100.0]
+
+
+def rollout_with_refs(ag, tr, env):
+    """A rollout buffer that stores the reference actions whatever the coefficient (to compare with 0)."""
+    buf = D.Rollout(ag, tr.alg["num_steps"], env.num_envs, A, "cpu")
+    buf.ref_actions = torch.full((tr.alg["num_steps"], env.num_envs, A), float("nan"))
+    return buf
