@@ -153,8 +153,9 @@ algorithm:
   tau: 0.99                   # τ of the momentum target EMA (eq. 8), paper range [0.9, 0.99]
   lambda_mse: 1.0             # λ, weight of L_mse (eq. 10) in L_moment + λ·L_mse (paper gives no value)
   hop_bc_coef: 0.0            # not in the paper (0 = the paper): weight of L_hop_bc, the mean squared gap between the
-                              # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on stairs-up
-                              # tiles, added to the PPO step (README "Choices ... (training)")
+                              # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
+                              # stairs-up rows, a step of its own optimizer after each PPO step (README "Choices ... (training)")
+  lr_hop_bc: 1.0e-4           # fixed rate of that step (not the KL schedule of α_ppo)
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]

@@ -246,7 +246,8 @@ class Rollout:
 
 class DynaWM:
     """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std),
-    'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ)."""
+    'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ), and, not in the paper, 'hop_bc'
+    (lr_hop_bc: θᵗ, θ, std) when algorithm.hop_bc_coef > 0."""
 
     def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
         self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)
@@ -266,6 +267,9 @@ class DynaWM:
             self.params["student"] = [*agent.student_encoder.parameters(),
                                       *(agent.predictor.parameters() if agent.momentum else [])]
             lrs["student"] = alg["lr_student"]
+        if alg["hop_bc_coef"]:          # not in the paper: reference-hop imitation, the PPO step's networks
+            self.params["hop_bc"] = list(self.params["ppo"])
+            lrs["hop_bc"] = alg["lr_hop_bc"]
         # fused Adam: one kernel per step instead of a loop over tensors (4x faster on CPU for these nets)
         self.optimizers = {k: torch.optim.Adam(p, lr=lrs[k], fused=True) for k, p in self.params.items()
                            if k != "wm"}
@@ -441,12 +445,7 @@ class DynaWM:
                     kl = (log_std - buf.log_std + (old_std.square() + (b_mean[mb] - mb_mean).square())
                           / (2 * new_std.square()) - 0.5).sum(-1).mean().item()
                 self._adapt_lr(kl)
-                loss = L_ppo - alg["entropy_coef"] * entropy
-                if b_ref is not None:    # not in the paper: imitate the reference hop where it is defined
-                    L_hop_bc = hop_bc_loss(mb_mean, b_ref[mb])
-                    loss = loss + alg["hop_bc_coef"] * L_hop_bc
-                    logs["loss_hop_bc"].append(L_hop_bc.item())
-                self._step("ppo", "loss_ppo", loss)
+                self._step("ppo", "loss_ppo", L_ppo - alg["entropy_coef"] * entropy)
                 logs["loss_ppo_t"].append(L_ppo_t.item())
                 logs["entropy"].append(entropy.item())
                 logs["approx_kl"].append(kl)
@@ -455,6 +454,16 @@ class DynaWM:
                 L_value = (ag.value(mb_priv, mb_hist) - b_returns[mb]).square().mean()
                 self._step("value", "loss_value", L_value)
                 logs["loss_value"].append(L_value.item())
+
+                # not in the paper (hop_bc_coef > 0): imitate the reference hop where it is defined, a step of its
+                # own optimizer at a fixed rate, so that the KL schedule of the PPO step does not brake it. Teacher
+                # rows only: the teacher sees the riser in its height scan; a student's zˢ does not show the distance
+                # to it, and imitating there pulled the actor into the crouch everywhere (every robot fell in 0.4 s).
+                if "hop_bc" in self.optimizers:
+                    mb_z = ag.policy_latent(None if mb_priv is None else mb_priv[:n_t], mb_hist)
+                    L_hop_bc = hop_bc_loss(ag.actor(mb_z, mb_obs[:n_t]), b_ref[mb_t])
+                    self._step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_hop_bc)
+                    logs["loss_hop_bc"].append(L_hop_bc.item())
 
         # ---- Alg. 1 lines 14-18: student epochs on D^s ----
         if b_idx_s.numel():

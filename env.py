@@ -143,6 +143,7 @@ LEGACY_VALUES = {
     "env.termination.stall_distance": CURRENT,
     "runner.max_wall_min": None,              # no wall-time limit
     "algorithm.hop_bc_coef": 0.0,             # no reference-hop imitation
+    "algorithm.lr_hop_bc": CURRENT,           # unused when hop_bc_coef is 0
 }
 
 

@@ -292,6 +292,8 @@ class Run:
             dynawm.check_layouts(ckpt, env)
             dynawm.load_networks(self.agent, ckpt)
             for k, opt in self.trainer.optimizers.items():
+                if k == "hop_bc" and k not in ckpt["optimizer"]:   # imitation switched on at this resume
+                    continue
                 opt.load_state_dict(ckpt["optimizer"][k])
             set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]

@@ -352,12 +352,11 @@ def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
     cfg, ag, tr = make(8)
     buf = _rollout(tr, FakeEnv())
     assert buf.ref_actions is None and "loss_hop_bc" not in tr.update(buf)
-    # on, and strong: the update pulls robot 3's first mean action toward the reference 2.0, which the same
-    # update without it (coefficient 0, same seed and rollout) does not
+    # on: its own step (own optimizer, fixed rate) pulls robot 3's first mean action toward the reference 2.0,
+    # which the same update without it (coefficient 0, same seed and rollout) does not
     moved = {}
     for coef in (100.0, 0.0):
-        cfg, ag, tr = make(8, f"algorithm.hop_bc_coef={coef}", "algorithm.desired_kl=null",
-                           "algorithm.entropy_coef=0.0", "algorithm.lr_ppo=0.01")
+        cfg, ag, tr = make(8, f"algorithm.hop_bc_coef={coef}", "algorithm.lr_hop_bc=0.01")
         env = FakeEnv()
         buf, _ = tr.collect(env, env.reset(), rollout_with_refs(ag, tr, env))
         assert torch.isnan(buf.ref_actions[:, [0, 1, 2, 4, 5, 6, 7]]).all() and (buf.ref_actions[:, 3, 0] == 2.0).all()
@@ -366,7 +365,7 @@ def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
         logs = tr.update(buf)
         with torch.no_grad():
             after = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])[:, 0]
-        assert logs["loss_hop_bc"] > 0.0                  # logged whenever references are stored
+        assert ("loss_hop_bc" in logs) == (coef > 0) and ("hop_bc" in tr.optimizers) == (coef > 0)
         moved[coef] = (after - before).mean().item()
     assert moved[100.0] > 0.1 and abs(moved[0.0]) < 0.5 * moved[100.0]
 
