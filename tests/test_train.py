@@ -252,3 +252,16 @@ def test_resume_fills_keys_added_since_with_their_old_values(tmp_path, capsys):
     cfg = torch.load(last, weights_only=True)["config"]
     assert cfg["env"]["terrain"]["stairs_geometry"] == "heightfield"    # what it trained on
     assert cfg["env"]["rewards"]["scales"]["stairs_air_time"] == 0.0
+
+
+def test_resume_can_switch_on_the_reference_hop_imitation(tmp_path):
+    d = str(tmp_path / "d")
+    assert main_in_process("--iterations", "1", "--run-dir", d) == 0
+    last = os.path.join(d, "checkpoints", "last.pt")
+    assert "hop_bc" not in torch.load(last, weights_only=True)["optimizer"]
+    # the older checkpoint has no 'hop_bc' optimizer: the resume starts it afresh, logs its loss and saves it
+    assert main_in_process("--resume", last, "--set", "algorithm.hop_bc_coef=1.0", "--iterations", "2",
+                           "--run-dir", d) == 0
+    ck = torch.load(last, weights_only=True)
+    assert "hop_bc" in ck["optimizer"] and ck["config"]["algorithm"]["hop_bc_coef"] == 1.0
+    assert rows(d)[-1]["loss_hop_bc"] == "0.0"          # flat ground: no riser, no reference, zero loss
