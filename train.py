@@ -356,11 +356,11 @@ class Run:
             from tqdm import tqdm
             bar = tqdm(total=total, initial=self.start, desc=self.variant, unit="it", dynamic_ncols=True)
         print(f"run folder: {self.dir}  ({self.variant}, {env.num_envs} robots, {self.device})", file=sys.stderr)
-        if limit_s is not None and self.wall_s() >= limit_s:
-            print(f"time limit: the checkpoint has {self.wall_s():.0f} s of training >= runner.max_wall_min "
-                  f"{run['max_wall_min']}; nothing to do (raise --max-minutes to continue)", file=sys.stderr)
-            return 0
         try:
+            if limit_s is not None and self.wall_s() >= limit_s:
+                print(f"time limit: the checkpoint has {self.wall_s():.0f} s of training >= runner.max_wall_min "
+                      f"{run['max_wall_min']}; nothing to do (raise --max-minutes to continue)", file=sys.stderr)
+                return 0
             for it in range(self.start + 1, total + 1):
                 stats.reset_iteration()
                 t0 = time.perf_counter()
