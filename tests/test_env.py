@@ -18,6 +18,9 @@ def make_env(n=8, seed=0, overrides=(), lanes=None):
 
 FLAT = ("env.terrain.mode=flat",)
 LANE = dict(tread=0.32, riser=0.16, num_steps=10, riser_noise=0.0, tread_noise=0.0, lip=0.0)
+HOP_REF = ("env.rewards.hop_ref_zones=[0.2,0.1,0.04]", "env.rewards.hop_ref_knee=[1.6,0.6,2.2]",
+           "env.rewards.hop_ref_sigma=0.3", "env.control.default_joint_pos=[0.0,-0.5,1.0,0.0,0.0,-0.5,1.0,0.0]",
+           "env.control.leg_action_scale=0.25")
 
 
 def test_model_names_and_order():
@@ -134,7 +137,7 @@ def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed()
 
 
 def test_riser_distance_and_the_reference_hop_on_a_box_lane():
-    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_hop_ref=2.0"), lanes=[LANE])
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_hop_ref=2.0", *HOP_REF), lanes=[LANE])
     e.reset()
     e.commands[:, 0] = 0.5
     e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]                 # heading +x, up the lane
@@ -168,7 +171,7 @@ def test_hop_reference_zones_and_actions():
     q = E.hop_reference(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2])
     assert np.isnan(q[[0, 5]]).all() and q[1:5].tolist() == [1.6, 0.6, 2.2, 2.2]
     # as actions: default knee 1.0 / hip -0.5, 0.25 rad per unit; knee (q - 1) / 0.25, hip (-q / 2 + 0.5) / 0.25
-    e = make_env(2, overrides=("env.terrain.mode=stairs",), lanes=[LANE])
+    e = make_env(2, overrides=("env.terrain.mode=stairs", *HOP_REF), lanes=[LANE])
     e.reset()
     e.commands[:, 0] = 0.5
     e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]
