@@ -98,6 +98,7 @@ env:
     hop_ref_zones: [0.2, 0.1, 0.04]   # m of riser_distance (wheel front to the riser ahead) where the reference hop's
                               # crouch, extension and tuck begin; the tuck lasts until the wheel's centre is over the riser
     hop_ref_knee: [1.6, 0.6, 2.2]     # rad, knee reference of the three zones (default pose 1.0)
+    hop_ref_lean: [0.0, 0.0, 0.0]     # rad added to the hips' -knee / 2 in the three zones (env.hop_ref_actions)
     hop_ref_sigma: 0.3        # rad, width of stairs_hop_ref's exp(-(q_knee - q_ref)^2 / sigma^2)
     hop_ref_lookahead: 0.2    # m past a wheel's front searched for a riser
     hop_ref_min_rise: 0.03    # m, a terrain rise this high above the ground under the wheel counts as a riser
@@ -156,6 +157,9 @@ algorithm:
                               # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
                               # stairs-up rows, a step of its own optimizer after each PPO step (README "Choices ... (training)")
   lr_hop_bc: 1.0e-4           # fixed rate of that step (not the KL schedule of α_ppo)
+  hop_mix: 0.0                # not in the paper (0 = the paper): β_mix, where the reference hop is defined a robot
+                              # executes (1 - β_mix)·a + β_mix·a_ref (dynawm.hop_mix_weight; README "Choices ... (training)")
+  hop_mix_iterations: [0, 0]  # absolute iterations: β_mix = hop_mix up to the first, linearly 0 at the second
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]

@@ -215,6 +215,22 @@ def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return gap.square().sum() / valid.sum().clamp(min=1)
 
 
+def hop_mix_weight(alg: dict, iteration: int) -> float:
+    """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
+    hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
+    absolute, so a resumed run continues the schedule where it stood."""
+    beta0, (start, end) = alg["hop_mix"], alg["hop_mix_iterations"]
+    if not 0.0 <= beta0 <= 1.0:
+        raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
+    if start > end:
+        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")
+    if beta0 == 0.0 or iteration >= end:
+        return 0.0
+    if iteration <= start:
+        return beta0
+    return beta0 * (end - iteration) / (end - start)
+
+
 @torch.no_grad()
 def ema_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """Eq. 8: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (Alg. 1 prints "(1 − τθˢ)"; eq. 8 is the intended form)."""
@@ -293,11 +309,13 @@ class DynaWM:
         return mean
 
     @torch.no_grad()
-    def collect(self, env, obs: dict, buf: Rollout = None, on_step=None):
+    def collect(self, env, obs: dict, buf: Rollout = None, on_step=None, mix: float = 0.0):
         """Run num_steps control steps of every robot; returns (buffer, next obs dict).
 
         Normalizer stats are updated with each step's raw o_t and s_t before normalizing (rsl_rl style).
         on_step(obs, reward, done, info) is called after each env.step (episode bookkeeping in train.py).
+        mix (not in the paper, hop_mix_weight): where env.hop_ref_actions is defined the robot executes
+        (1 - mix)·a_t + mix·a_ref, a part of the environment for PPO: the buffer keeps the policy's own a_t.
         """
         ag, T, N = self.agent, self.alg["num_steps"], env.num_envs
         buf = buf or Rollout(ag, T, N, env.num_actions, self.device)
@@ -326,9 +344,11 @@ class DynaWM:
             if buf.priv is not None:
                 buf.priv[t] = s_n
             buf.terrain_label[t] = env.terrain_label
+            ref = self._to(env.hop_ref_actions()).float() if buf.ref_actions is not None or mix else None
             if buf.ref_actions is not None:              # the reference for the state this action is taken in
-                buf.ref_actions[t] = self._to(env.hop_ref_actions()).float()
-            obs, reward, done, info = env.step(action.cpu().numpy())
+                buf.ref_actions[t] = ref
+            executed = action if not mix else torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
+            obs, reward, done, info = env.step(executed.cpu().numpy())
             buf.rewards[t], buf.dones[t] = self._to(reward), self._to(done).float()
             final = self._to(info["final_privileged"])
             if buf.next_priv is not None:

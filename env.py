@@ -144,6 +144,9 @@ LEGACY_VALUES = {
     "runner.max_wall_min": None,              # no wall-time limit
     "algorithm.hop_bc_coef": 0.0,             # no reference-hop imitation
     "algorithm.lr_hop_bc": CURRENT,           # unused when hop_bc_coef is 0
+    "env.rewards.hop_ref_lean": [0.0, 0.0, 0.0],   # hips at -knee / 2 in every zone
+    "algorithm.hop_mix": 0.0,                 # no reference-hop action mix
+    "algorithm.hop_mix_iterations": CURRENT,  # unused when hop_mix is 0
 }
 
 
@@ -882,14 +885,17 @@ class WheelLeggedEnv:
     def hop_ref_actions(self) -> np.ndarray:
         """(N, 8) actions of the reference hop (rewards.hop_ref_*) where the stepping aids are on: both knees at
         hop_reference of the leading wheel's riser distance (a symmetric hop), both hips at -knee / 2, which keeps
-        the wheel under the hip (both links 0.22 m); NaN elsewhere, and always for abad and wheels."""
+        the wheel under the hip (both links 0.22 m), plus the zone's hop_ref_lean; NaN elsewhere, and always for
+        abad and wheels."""
         r, scale = self.cfg["rewards"], self.cfg["control"]["leg_action_scale"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        q = np.where(self._stepping_aid_on(), hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
+        on = self._stepping_aid_on()
+        q = np.where(on, hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
+        lean = np.where(on, hop_reference(d, r["hop_ref_zones"], r["hop_ref_lean"]), np.nan)
         out = np.full((self.num_envs, 8), np.nan)
         for knee, hip in zip(KNEE, HIP):
             out[:, knee] = (q - self.default_joint_pos[knee]) / scale
-            out[:, hip] = (-q / 2 - self.default_joint_pos[hip]) / scale
+            out[:, hip] = (-q / 2 + lean - self.default_joint_pos[hip]) / scale
         return out
 
     def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:

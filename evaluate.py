@@ -614,7 +614,7 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         reached = np.where(alive & past & level, np.maximum(reached, k), reached)
     return {"lane": lane, "riser": riser, "treads": reached, "fell": fell, "num_steps": num_steps,
             "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
-            "knee": list(rw["hop_ref_knee"])}
+            "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
 
 
 def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
@@ -1539,8 +1539,8 @@ def reference_hop_report(a, log) -> dict:
         rows.append({"riser_m": h, "robots": int(sel.sum()), "mean_treads": float(t.mean()),
                      "reached_first": float(np.mean(t >= 1)), "reached_top": float(np.mean(t == res["num_steps"])),
                      "fell": float(np.mean(res["fell"][sel]))})
-    print(f"reference hop (zones {res['zones']} m, knee {res['knee']} rad) over the teacher of "
-          f"{a.checkpoint}; {res['tread']} m treads, {res['num_steps']} steps, v_x {res['command_vx']} m/s, "
+    print(f"reference hop (zones {res['zones']} m, knee {res['knee']} rad, hip lean {res['lean']} rad) over the "
+          f"teacher of {a.checkpoint}; {res['tread']} m treads, {res['num_steps']} steps, v_x {res['command_vx']} m/s, "
           f"noise {'on' if a.noise else 'off'}")
     print("| riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell |")
     print("|---|---|---|---|---|---|")
@@ -1550,7 +1550,7 @@ def reference_hop_report(a, log) -> dict:
     out = a.out or _default_out(a.checkpoint)
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "reference_hop.json"), {"rows": rows, "zones": res["zones"], "knee": res["knee"],
-                                                         "noise": bool(a.noise)})
+                                                         "lean": res["lean"], "noise": bool(a.noise)})
     log(f"wrote {out}/reference_hop.json")
     return {"rows": rows}
 

@@ -104,6 +104,7 @@ def resolve_config(args, ckpt=None) -> dict:
         profile = profiles[args.profile]
     cfg = apply_overrides(cfg, [*profile, *args.set, *cli_overrides(args)])
     dynawm.resolve_variant(cfg["algorithm"])            # fails early, naming the inconsistent key
+    dynawm.hop_mix_weight(cfg["algorithm"], 0)          # ... and a bad reference-hop mix schedule
     limit = cfg["runner"]["max_wall_min"]
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or limit <= 0):
         raise ConfigError(f"runner.max_wall_min must be a positive number of minutes or null, got {limit!r}")
@@ -364,7 +365,8 @@ class Run:
             for it in range(self.start + 1, total + 1):
                 stats.reset_iteration()
                 t0 = time.perf_counter()
-                buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step)
+                mix = dynawm.hop_mix_weight(cfg["algorithm"], it)
+                buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step, mix=mix)
                 t1 = time.perf_counter()
                 try:
                     losses = self.trainer.update(buf)
@@ -377,6 +379,8 @@ class Run:
                 row = {"iteration": it, "total_steps": it * steps, "wall_s": self.wall_s(),
                        "collect_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
                        "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(env.terrain_level_by_type()), **losses}
+                if cfg["algorithm"]["hop_mix"]:
+                    row["hop_mix"] = mix
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
                 self.log.write(row)

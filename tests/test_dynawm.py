@@ -370,6 +370,36 @@ def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
     assert moved[100.0] > 0.1 and abs(moved[0.0]) < 0.5 * moved[100.0]
 
 
+def test_hop_mix_schedule_by_hand():
+    alg = {"hop_mix": 0.8, "hop_mix_iterations": [100, 300]}
+    # 0.8 up to 100, then linearly to 0 at 300: 0.8 * (300 - 250) / 200 = 0.2 at 250
+    assert [D.hop_mix_weight(alg, i) for i in (1, 100, 200, 250, 300, 400)] == pytest.approx([0.8, 0.8, 0.4, 0.2, 0, 0])
+    assert D.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [50, 50]}, 49) == 0.5     # a step at 50
+    assert D.hop_mix_weight({"hop_mix": 0.0, "hop_mix_iterations": [0, 0]}, 1) == 0.0        # the paper
+    with pytest.raises(ValueError, match="hop_mix must be in"):
+        D.hop_mix_weight({"hop_mix": 1.5, "hop_mix_iterations": [0, 10]}, 1)
+    with pytest.raises(ValueError, match="start <= end"):
+        D.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [10, 0]}, 1)
+
+
+def test_collect_executes_the_mixed_action_and_stores_the_policys_own():
+    class RecordingEnv(FakeEnv):
+        def step(self, actions):
+            self.executed.append(actions.copy())
+            return super().step(actions)
+    cfg, ag, tr = make(8)
+    env = RecordingEnv()
+    env.executed = []
+    buf, _ = tr.collect(env, env.reset(), mix=0.25)
+    executed, own = np.stack(env.executed), buf.actions.numpy()
+    # robot 3, action 0 has the reference 2.0: 0.75 a + 0.25 * 2.0; every other entry is the policy's own a
+    assert executed[:, 3, 0] == pytest.approx(0.75 * own[:, 3, 0] + 0.5, abs=1e-6)
+    keep = np.ones(executed.shape, bool)
+    keep[:, 3, 0] = False
+    assert np.array_equal(executed[keep], own[keep])
+    assert buf.ref_actions is None                       # mixing alone stores no reference
+
+
 def rollout_with_refs(ag, tr, env):
     """A rollout buffer that stores the reference actions whatever the coefficient (to compare with 0)."""
     buf = D.Rollout(ag, tr.alg["num_steps"], env.num_envs, A, "cpu")

@@ -19,6 +19,7 @@ def make_env(n=8, seed=0, overrides=(), lanes=None):
 FLAT = ("env.terrain.mode=flat",)
 LANE = dict(tread=0.32, riser=0.16, num_steps=10, riser_noise=0.0, tread_noise=0.0, lip=0.0)
 HOP_REF = ("env.rewards.hop_ref_zones=[0.2,0.1,0.04]", "env.rewards.hop_ref_knee=[1.6,0.6,2.2]",
+           "env.rewards.hop_ref_lean=[0.0,0.0,0.0]",
            "env.rewards.hop_ref_sigma=0.3", "env.control.default_joint_pos=[0.0,-0.5,1.0,0.0,0.0,-0.5,1.0,0.0]",
            "env.control.leg_action_scale=0.25")
 
@@ -183,6 +184,10 @@ def test_hop_reference_zones_and_actions():
     # the leading (left) wheel sets both legs: crouch, knee 1.6
     assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-1.2, -1.2])
     assert np.isnan(a[0, [0, 3, 4, 7]]).all() and np.isnan(a[1]).all()
+    # a lean of 0.1 rad in the crouch zone: hip (-1.6 / 2 + 0.1 + 0.5) / 0.25 = -0.8, knee unchanged
+    e.cfg["rewards"]["hop_ref_lean"] = [0.1, 0.2, 0.3]
+    a = e.hop_ref_actions()
+    assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-0.8, -0.8])
     e.commands[0, 0] = 0.0                               # not told to drive: no reference
     assert np.isnan(e.hop_ref_actions()[0]).all()
 
