@@ -153,7 +153,8 @@ LEGACY_VALUES = {
 def hop_reference(d: np.ndarray, zones, knee) -> np.ndarray:
     """Knee reference (rad) of the reference hop (rewards.hop_ref_*) at riser distances `d` (m, any shape):
     knee[0] (crouch) for zones[0] >= d > zones[1], knee[1] (extension) for zones[1] >= d > zones[2], knee[2]
-    (tuck) for d <= zones[2]; NaN outside the zones (no riser ahead, or too far)."""
+    (tuck) for d <= zones[2]; NaN outside the zones (no riser ahead, or too far). Any per-zone triple works
+    as `knee` (hop_ref_actions passes the hip leans too)."""
     d0, d1, d2 = zones
     return np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [float(k) for k in knee], np.nan)
 
@@ -889,9 +890,8 @@ class WheelLeggedEnv:
         abad and wheels."""
         r, scale = self.cfg["rewards"], self.cfg["control"]["leg_action_scale"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        on = self._stepping_aid_on()
-        q = np.where(on, hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
-        lean = np.where(on, hop_reference(d, r["hop_ref_zones"], r["hop_ref_lean"]), np.nan)
+        q = np.where(self._stepping_aid_on(), hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
+        lean = hop_reference(d, r["hop_ref_zones"], r["hop_ref_lean"])      # NaN q makes the hips NaN too
         out = np.full((self.num_envs, 8), np.nan)
         for knee, hip in zip(KNEE, HIP):
             out[:, knee] = (q - self.default_joint_pos[knee]) / scale
