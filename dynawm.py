@@ -219,7 +219,10 @@ def hop_mix_weight(alg: dict, iteration: int) -> float:
     """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
     hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
     absolute, so a resumed run continues the schedule where it stood."""
-    beta0, (start, end) = alg["hop_mix"], alg["hop_mix_iterations"]
+    beta0, span = alg["hop_mix"], alg["hop_mix_iterations"]
+    if not (isinstance(span, (list, tuple)) and len(span) == 2):
+        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
+    start, end = span
     if not 0.0 <= beta0 <= 1.0:
         raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
     if start > end:
