@@ -223,7 +223,7 @@ def hop_mix_weight(alg: dict, iteration: int) -> float:
     if not (isinstance(span, (list, tuple)) and len(span) == 2):
         raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
     start, end = span
-    if not 0.0 <= beta0 <= 1.0:
+    if isinstance(beta0, bool) or not isinstance(beta0, (int, float)) or not 0.0 <= beta0 <= 1.0:
         raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
     if start > end:
         raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")

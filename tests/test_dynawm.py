@@ -378,6 +378,8 @@ def test_hop_mix_schedule_by_hand():
     assert D.hop_mix_weight({"hop_mix": 0.0, "hop_mix_iterations": [0, 0]}, 1) == 0.0        # the paper
     with pytest.raises(ValueError, match="hop_mix must be in"):
         D.hop_mix_weight({"hop_mix": 1.5, "hop_mix_iterations": [0, 10]}, 1)
+    with pytest.raises(ValueError, match="hop_mix must be in"):
+        D.hop_mix_weight({"hop_mix": "half", "hop_mix_iterations": [0, 10]}, 1)
     with pytest.raises(ValueError, match=r"must be \[start, end\], got 5"):
         D.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": 5}, 1)
     with pytest.raises(ValueError, match="start <= end"):
