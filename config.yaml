@@ -157,8 +157,9 @@ algorithm:
                               # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
                               # stairs-up rows, a step of its own optimizer after each PPO step (README "Choices ... (training)")
   lr_hop_bc: 1.0e-4           # fixed rate of that step (not the KL schedule of α_ppo)
-  hop_bc_anchor: false        # not in the paper: that step also holds the hip and knee actions outside the reference's
-                              # zones at the rollout's mean (dynawm.hop_anchor_loss), so the imitation stays local
+  hop_bc_anchor: 0.0          # not in the paper (0 = off): weight of L_hop_anchor in that step, which holds every action
+                              # the reference does not set at the rollout's mean (dynawm.hop_anchor_loss), so that the
+                              # imitation changes the hop only
   hop_mix: 0.0                # not in the paper (0 = the paper): β_mix, where the reference hop is defined a robot
                               # executes (1 - β_mix)·a + β_mix·a_ref (dynawm.hop_mix_weight; README "Choices ... (training)")
   hop_mix_iterations: [0, 0]  # absolute iterations: β_mix = hop_mix up to the first, linearly 0 at the second

@@ -215,12 +215,12 @@ def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return gap.square().sum() / valid.sum().clamp(min=1)
 
 
-def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-    """Mean of (mean - old_mean)^2 over the entries of the reference's columns `cols` (bool per action: those it
-    sets somewhere in the rollout, the hips and knees) where the reference is NaN; 0 where there are none. Not in
-    the paper (algorithm.hop_bc_anchor): holds the leg actions outside the reference's zones at the rollout's own,
-    so that imitating the hop does not drag the legs toward the crouch everywhere (README "Choices ... (training)")."""
-    free = torch.isnan(ref) & cols
+def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor) -> torch.Tensor:
+    """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
+    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor weighs it):
+    holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs in the
+    hop and nothing else (README "Choices ... (training)")."""
+    free = torch.isnan(ref)
     gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
     return gap.square().sum() / free.sum().clamp(min=1)
 
@@ -427,7 +427,6 @@ class DynaWM:
         b_obs, b_hist, b_priv, b_next_priv = flat(buf.obs), flat(buf.hist), flat(buf.priv), flat(buf.next_priv)
         b_actions, b_mean, b_log_prob = flat(buf.actions), flat(buf.mean), flat(buf.log_prob)
         b_ref = flat(buf.ref_actions)
-        b_ref_cols = None if b_ref is None else ~torch.isnan(b_ref).all(0)   # the actions the reference sets
         b_returns, b_adv = flat(b_returns), flat(b_adv)
         b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)        # joint normalization of both groups (CTS)
         b_wm_valid = flat(buf.dones) == 0                            # s_{t+1} of a reset robot is not its successor
@@ -498,9 +497,9 @@ class DynaWM:
                     mb_mean_t = ag.actor(mb_z, mb_obs[:n_t])
                     L_hop_bc = hop_bc_loss(mb_mean_t, b_ref[mb_t])
                     L_imitate = L_hop_bc
-                    if alg["hop_bc_anchor"]:      # elsewhere the legs keep the rollout's mean (b_mean, pre-update)
-                        L_hop_anchor = hop_anchor_loss(mb_mean_t, b_ref[mb_t], b_mean[mb_t], b_ref_cols)
-                        L_imitate = L_imitate + L_hop_anchor
+                    if alg["hop_bc_anchor"]:      # everything else keeps the rollout's mean (b_mean, pre-update)
+                        L_hop_anchor = hop_anchor_loss(mb_mean_t, b_ref[mb_t], b_mean[mb_t])
+                        L_imitate = L_imitate + alg["hop_bc_anchor"] * L_hop_anchor
                         logs["loss_hop_anchor"].append(L_hop_anchor.item())
                     self._step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
                     logs["loss_hop_bc"].append(L_hop_bc.item())

@@ -370,38 +370,35 @@ def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
     assert moved[100.0] > 0.1 and abs(moved[0.0]) < 0.5 * moved[100.0]
 
 
-def test_hop_anchor_loss_by_hand_and_it_keeps_the_rest_of_the_legs():
+def test_hop_anchor_loss_by_hand_and_it_keeps_the_rest_of_the_policy():
     mean = torch.tensor([[1.0, 2.0, 5.0], [3.0, 4.0, 7.0]])
     old = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
     nan = float("nan")
     ref = torch.tensor([[nan, 1.0, nan], [nan, nan, nan]])
-    # column 1 is the reference's; its free entry is row 1: (4 - 1)^2. Column 0 and 2 are not: no loss.
-    cols = torch.tensor([False, True, False])
-    assert D.hop_anchor_loss(mean, ref, old, cols).item() == pytest.approx(9.0)
-    # a minibatch without a reference row still holds the reference's columns: ((2-0)^2 + (4-1)^2) / 2
-    assert D.hop_anchor_loss(mean, torch.full_like(mean, nan), old, cols).item() == pytest.approx(6.5)
-    assert D.hop_anchor_loss(mean, ref, old, torch.zeros(3, dtype=torch.bool)).item() == 0.0
-    # in the update: the imitation pulls robot 3's first mean action toward 2.0 either way (with the anchor, more
-    # than the others'); with the anchor the other teachers' first mean action moves less than without (same seed
-    # and rollout; 0.035 against 0.10 when written)
-    drift, pulled = {}, {}
-    for anchor in (False, True):
-        cfg, ag, tr = make(8, "algorithm.hop_bc_coef=100.0", "algorithm.lr_hop_bc=0.01",
-                           f"algorithm.hop_bc_anchor={str(anchor).lower()}")
+    # every entry but the reference's (row 0, column 1): (1^2 + 5^2 + 2^2 + 3^2 + 6^2) / 5
+    assert D.hop_anchor_loss(mean, ref, old).item() == pytest.approx((1 + 25 + 4 + 9 + 36) / 5)
+    assert D.hop_anchor_loss(mean, torch.ones_like(mean), old).item() == 0.0
+    # in the update (same seed and rollout): the imitation moves robot 3's first mean action toward 2.0 with or
+    # without the anchor, against the same update without imitation (coefficient 0); with the anchor, the other
+    # teachers' mean actions end closer to the rollout's own (buf.mean) than without it. (When written: pulled 0.136
+    # and 0.028; the others' mean |gap| to buf.mean 0.038 without, 0.010 with the anchor, 0.015 with no imitation:
+    # FakeEnv's random observations do not let the actor tell robot 3 apart, so the anchor costs pull here.)
+    after = {}
+    for coef, anchor in ((0.0, 0.0), (100.0, 0.0), (100.0, 1000.0)):
+        cfg, ag, tr = make(8, f"algorithm.hop_bc_coef={coef}", "algorithm.lr_hop_bc=0.01",
+                           f"algorithm.hop_bc_anchor={anchor}")
         env = FakeEnv()
         buf, _ = tr.collect(env, env.reset(), rollout_with_refs(ag, tr, env))
-        others = [i for i in range(8) if i != 3 and not tr.is_student[i]]
-        first = lambda i: ag.actor(ag.teacher_encoder(buf.priv[:, i]), buf.obs[:, i])[:, 0]
-        with torch.no_grad():
-            before = {i: first(i) for i in [3] + others}
         logs = tr.update(buf)
+        assert ("loss_hop_anchor" in logs) == (coef > 0 and anchor > 0)
         with torch.no_grad():
-            moved = {i: first(i) - before[i] for i in before}
-        assert ("loss_hop_anchor" in logs) == anchor
-        pulled[anchor] = moved[3].mean().item()
-        drift[anchor] = torch.stack([moved[i].abs().mean() for i in others]).mean().item()
-    assert pulled[True] > drift[True] > 0.0 and pulled[False] > 0.0
-    assert drift[True] < 0.5 * drift[False]
+            after[coef, anchor] = torch.stack([ag.actor(ag.teacher_encoder(buf.priv[:, i]), buf.obs[:, i])
+                                               for i in range(8)], dim=1)            # (T, N, A)
+    others = [i for i in range(8) if i != 3 and not tr.is_student[i]]
+    pulled = {anchor: (after[100.0, anchor] - after[0.0, 0.0])[:, 3, 0].mean().item() for anchor in (0.0, 1000.0)}
+    drift = {anchor: (after[100.0, anchor] - buf.mean)[:, others].abs().mean().item() for anchor in (0.0, 1000.0)}
+    assert pulled[0.0] > 0.05 and pulled[1000.0] > 0.01
+    assert drift[1000.0] < 0.5 * drift[0.0]
 
 
 def test_hop_mix_schedule_by_hand():
