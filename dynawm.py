@@ -276,7 +276,7 @@ class Rollout:
 class DynaWM:
     """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std),
     'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ), and, not in the paper, 'hop_bc'
-    (lr_hop_bc: θᵗ, θ, std) when algorithm.hop_bc_coef > 0."""
+    (lr_hop_bc: θᵗ, θ, std; θ, std with hop_bc_actor_only) when algorithm.hop_bc_coef > 0."""
 
     def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
         self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)
@@ -297,7 +297,9 @@ class DynaWM:
                                       *(agent.predictor.parameters() if agent.momentum else [])]
             lrs["student"] = alg["lr_student"]
         if alg["hop_bc_coef"]:          # not in the paper: reference-hop imitation, the PPO step's networks
-            self.params["hop_bc"] = list(self.params["ppo"])
+            # (hop_bc_actor_only: the actor θ and std alone, so that θᵗ, and with it the critic's input and the
+            # students' target zᵗ, stays with the paper's losses)
+            self.params["hop_bc"] = list(agent.actor.parameters() if alg["hop_bc_actor_only"] else self.params["ppo"])
             lrs["hop_bc"] = alg["lr_hop_bc"]
         # fused Adam: one kernel per step instead of a loop over tensors (4x faster on CPU for these nets)
         self.optimizers = {k: torch.optim.Adam(p, lr=lrs[k], fused=True) for k, p in self.params.items()

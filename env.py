@@ -146,6 +146,7 @@ LEGACY_VALUES = {
     "algorithm.lr_hop_bc": CURRENT,           # unused when hop_bc_coef is 0
     "env.rewards.hop_ref_lean": [0.0, 0.0, 0.0],   # hips at -knee / 2 in every zone
     "algorithm.hop_bc_anchor": 0.0,           # imitation without the anchor
+    "algorithm.hop_bc_actor_only": False,     # imitation trained θᵗ and θ
     "algorithm.hop_mix": 0.0,                 # no reference-hop action mix
     "algorithm.hop_mix_iterations": CURRENT,  # unused when hop_mix is 0
 }

@@ -367,6 +367,12 @@ def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
             after = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])[:, 0]
         assert ("loss_hop_bc" in logs) == (coef > 0) and ("hop_bc" in tr.optimizers) == (coef > 0)
         moved[coef] = (after - before).mean().item()
+    # hop_bc_actor_only: the imitation step holds the actor's parameters and not the teacher encoder's
+    cfg, ag, tr = make(8, "algorithm.hop_bc_coef=1.0", "algorithm.hop_bc_actor_only=true")
+    assert {id(p) for p in tr.params["hop_bc"]} == {id(p) for p in ag.actor.parameters()}
+    cfg, ag, tr = make(8, "algorithm.hop_bc_coef=1.0")
+    assert {id(p) for p in tr.params["hop_bc"]} == {id(p) for p in [*ag.teacher_encoder.parameters(),
+                                                                    *ag.actor.parameters()]}
     assert moved[100.0] > 0.1 and abs(moved[0.0]) < 0.5 * moved[100.0]
 
 
