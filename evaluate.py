@@ -588,7 +588,9 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     """Play the config's reference hop over the teacher on box stairs, one lane per riser: the teacher drives
     (wheels, abad) and the hips and knees follow env.hop_ref_actions near each riser. A check that the
     stairs_hop_ref aid rewards a motion that climbs at all; not a policy. Per robot, over its first episode:
-    lane, the highest tread reached with both wheels on it (0..num_steps), and whether it fell."""
+    lane, the highest tread reached with both wheels on it (0..num_steps), whether it fell, and on the step
+    before the fall its projected gravity along the base x (> 0: pitched nose-down) and its speed up the stairs
+    (world x, m/s, an exponential mean over the last ~0.5 s, so that the tip itself weighs little)."""
     lanes = [_lane(tread, h, num_steps) for h in risers]
     c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides)
     n = len(lanes) * agents_per_lane
@@ -599,12 +601,17 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     riser = np.asarray(risers, dtype=float)[lane]
     first_riser = np.broadcast_to(env.stairs_start_x, (n,))
     reached, fell, alive = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool)
+    fall_gx, fall_vx, vx = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
     obs = env.reset()
     for _ in range(int(episode_s / env.dt) - 1):
         ref = env.hop_ref_actions()                      # NaN outside the zones: the teacher's action stays
         a = np.where(np.isnan(ref), act(obs), ref).astype(np.float32)
+        vx += (env.dt / 0.5) * (env.last_base_vel_w[:, 0] - vx)   # world velocity of the latest step
+        gx = env.projected_gravity[:, 0].copy()          # taken before the step: a fallen robot is reset in it
         obs, _, done, info = env.step(a)
-        fell |= alive & done & ~info["time_outs"]
+        falls = alive & done & ~info["time_outs"]
+        fall_gx, fall_vx = np.where(falls, gx, fall_gx), np.where(falls, vx, fall_vx)
+        fell |= falls
         alive &= ~done
         # a tread k is reached when both wheels' bottoms stand at k risers (+-2 cm) past its riser
         h = env.wheel_pos_w[:, :, 2] - env.wheel_radius
@@ -612,7 +619,8 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         past = env.wheel_pos_w[:, :, 0].min(1) > first_riser + (k - 1) * tread
         level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
         reached = np.where(alive & past & level, np.maximum(reached, k), reached)
-    return {"lane": lane, "riser": riser, "treads": reached, "fell": fell, "num_steps": num_steps,
+    return {"lane": lane, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx, "fall_vx": fall_vx,
+            "num_steps": num_steps,
             "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
             "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
 
@@ -1536,17 +1544,24 @@ def reference_hop_report(a, log) -> dict:
     for i, h in enumerate(risers):
         sel = res["lane"] == i
         t = res["treads"][sel]
+        f = sel & res["fell"]
         rows.append({"riser_m": h, "robots": int(sel.sum()), "mean_treads": float(t.mean()),
                      "reached_first": float(np.mean(t >= 1)), "reached_top": float(np.mean(t == res["num_steps"])),
-                     "fell": float(np.mean(res["fell"][sel]))})
+                     "fell": float(np.mean(res["fell"][sel])),
+                     # of the robots that fell: nose-down (projected gravity x > 0.5) and speed, before the fall
+                     "fell_nose_down": float(np.mean(res["fall_gx"][f] > 0.5)) if f.any() else None,
+                     "fall_vx_m_s": float(np.mean(res["fall_vx"][f])) if f.any() else None})
     print(f"reference hop (zones {res['zones']} m, knee {res['knee']} rad, hip lean {res['lean']} rad) over the "
           f"teacher of {a.checkpoint}; {res['tread']} m treads, {res['num_steps']} steps, v_x {res['command_vx']} m/s, "
           f"noise {'on' if a.noise else 'off'}")
-    print("| riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell |")
-    print("|---|---|---|---|---|---|")
+    print("| riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell | of those, "
+          "nose-down | their speed (m/s) |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
+        down = "–" if r["fell_nose_down"] is None else f"{100 * r['fell_nose_down']:.0f} %"
+        vx = "–" if r["fall_vx_m_s"] is None else f"{r['fall_vx_m_s']:.2f}"
         print(f"| {r['riser_m']:.2f} | {r['robots']} | {r['mean_treads']:.2f} | {100 * r['reached_first']:.0f} % | "
-              f"{100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % |")
+              f"{100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % | {down} | {vx} |")
     out = a.out or _default_out(a.checkpoint)
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "reference_hop.json"), {"rows": rows, "zones": res["zones"], "knee": res["knee"],

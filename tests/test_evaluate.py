@@ -379,6 +379,9 @@ def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
         rows[name] = json.loads((tmp_path / name / "reference_hop.json").read_text())["rows"][0]
         assert rows[name]["riser_m"] == 0.12 and rows[name]["robots"] == 2
     assert rows["off"]["mean_treads"] == 0.0 and rows["off"]["fell"] == 0.0
+    assert rows["off"]["fell_nose_down"] is None and rows["off"]["fall_vx_m_s"] is None   # nobody fell
     assert rows["on"]["reached_first"] == 1.0
+    if rows["on"]["fell"]:                    # the fall's pitch and speed come from the step before it
+        assert rows["on"]["fell_nose_down"] in (0.0, 0.5, 1.0) and abs(rows["on"]["fall_vx_m_s"]) < 10.0
     r = _run([*base, "--policy", "student"])
     assert r.returncode == 2 and "--reference-hop plays over the teacher alone" in r.stderr
