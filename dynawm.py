@@ -217,9 +217,9 @@ def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
 
 def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor) -> torch.Tensor:
     """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
-    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor weighs it):
-    holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs in the
-    hop and nothing else (README "Choices ... (training)")."""
+    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor
+    weighs it): holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs
+    in the hop and nothing else (README "Choices ... (training)")."""
     free = torch.isnan(ref)
     gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
     return gap.square().sum() / free.sum().clamp(min=1)

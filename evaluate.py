@@ -620,8 +620,7 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
         reached = np.where(alive & past & level, np.maximum(reached, k), reached)
     return {"lane": lane, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx, "fall_vx": fall_vx,
-            "num_steps": num_steps,
-            "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
+            "num_steps": num_steps, "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
             "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
 
 

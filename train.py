@@ -292,8 +292,11 @@ class Run:
         if ckpt is not None:
             dynawm.check_layouts(ckpt, env)
             dynawm.load_networks(self.agent, ckpt)
+            # the imitation step's optimizer starts afresh when this resume switches it on or changes its networks
+            bc_nets_changed = (ckpt["config"]["algorithm"].get("hop_bc_actor_only", False)
+                               != cfg["algorithm"]["hop_bc_actor_only"])
             for k, opt in self.trainer.optimizers.items():
-                if k == "hop_bc" and k not in ckpt["optimizer"]:   # imitation switched on at this resume
+                if k == "hop_bc" and (k not in ckpt["optimizer"] or bc_nets_changed):
                     continue
                 opt.load_state_dict(ckpt["optimizer"][k])
             set_rng_state(ckpt["rng"])

@@ -267,3 +267,9 @@ def test_resume_can_switch_on_the_reference_hop_imitation(tmp_path):
     ck = torch.load(last, weights_only=True)
     assert "hop_bc" in ck["optimizer"] and ck["config"]["algorithm"]["hop_bc_coef"] == 1.0
     assert rows(d)[-1]["loss_hop_bc"] == "0.0"          # flat ground: no riser, no reference, zero loss
+    # switching the imitation to the actor alone starts its optimizer afresh, over the actor's tensors only
+    n_all = len(ck["optimizer"]["hop_bc"]["param_groups"][0]["params"])
+    assert main_in_process("--resume", last, "--set", "algorithm.hop_bc_actor_only=true", "--iterations", "3",
+                           "--run-dir", d) == 0
+    ck = torch.load(last, weights_only=True)
+    assert 0 < len(ck["optimizer"]["hop_bc"]["param_groups"][0]["params"]) < n_all
