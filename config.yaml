@@ -118,6 +118,7 @@ env:
       stairs_air_time: 0.0    # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
       stairs_clearance: 0.0   # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
       stairs_hop_ref: 0.0     # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
+      stairs_climb: 0.0       # stepping aid on stairs-up tiles, not in Table III: 0 = the paper; per metre of new height
       stall: 0.0              # x dt = reward per stall termination (termination.stall_time_s); not in Table III
   termination:
     contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank

@@ -145,6 +145,7 @@ LEGACY_VALUES = {
     "algorithm.hop_bc_coef": 0.0,             # no reference-hop imitation
     "algorithm.lr_hop_bc": CURRENT,           # unused when hop_bc_coef is 0
     "env.rewards.hop_ref_lean": [0.0, 0.0, 0.0],   # hips at -knee / 2 in every zone
+    "env.rewards.scales.stairs_climb": 0.0,   # no climb-progress aid
     "algorithm.hop_bc_anchor": 0.0,           # imitation without the anchor
     "algorithm.hop_bc_actor_only": False,     # imitation trained θᵗ and θ
     "algorithm.hop_mix": 0.0,                 # no reference-hop action mix
@@ -609,6 +610,7 @@ class WheelLeggedEnv:
         self.wheel_contact = np.zeros((N, 2), bool)
         self.wheel_pos_w = np.zeros((N, 2, 3))      # m, wheel centres in the world frame
         self.wheel_air_time = np.zeros((N, 2))      # s each wheel has been off the ground, 0 in contact
+        self.climb_best = np.zeros(N)               # m, highest ground under both wheels this episode (stairs_climb)
         self.stall_anchor = np.zeros((N, 2))        # m, base xy where the robot last moved stall_distance
         self.stall_timer = np.zeros(N)              # s since then
         self.touchdown_air_time = np.zeros((N, 2))  # s of flight that ended at this step (0 if none)
@@ -633,6 +635,7 @@ class WheelLeggedEnv:
         """Reset every robot; return the observation dict."""
         self._reset_robots(np.arange(self.num_envs))
         self._refresh_state()
+        self.climb_best[:] = self._ground_under_wheels()
         self._update_heading_command()
         return self._observe(np.arange(self.num_envs), self._height_scan())
 
@@ -681,6 +684,7 @@ class WheelLeggedEnv:
         terms[unstable] = 0.0
         reward = terms.sum(1)
         self.episode_sums += terms
+        self.climb_best = np.maximum(self.climb_best, self._ground_under_wheels())   # after stairs_climb paid
 
         time_out = self.episode_step >= self.max_episode_length
         terminated = self._terminated() | unstable
@@ -700,6 +704,7 @@ class WheelLeggedEnv:
             self._update_curriculum(ids)
             self._reset_robots(ids)
             self._refresh_state(ids)
+            self.climb_best[ids] = self._ground_under_wheels()[ids]
             scan[ids] = self._height_scan(ids)
 
         resample = np.flatnonzero(self.command_timer >= self.cfg["commands"]["resample_time_s"])
@@ -871,6 +876,20 @@ class WheelLeggedEnv:
         h = w[..., 2] - self.wheel_radius - self.terrain.height_at(w[..., 0], w[..., 1])
         lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
         return lifted.sum(1) * self._stepping_aid_on()
+
+    def _ground_under_wheels(self) -> np.ndarray:
+        """(N,) m, the lower of the terrain heights under the two wheels' centres: a wheel's centre is over a
+        tread only once that wheel has climbed its riser."""
+        w = self.wheel_pos_w
+        return self.terrain.height_at(w[..., 0], w[..., 1]).min(1)
+
+    def _reward_stairs_climb(self):
+        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles, while v_x
+        # is commanded, the height (m) by which the ground under both wheels rises above its highest so far in
+        # this episode (climb_best, a ratchet), per second; weight x dt x this = weight x metres climbed. A
+        # climb pays once, whether or not the robot falls after it.
+        gain = np.maximum(self._ground_under_wheels() - self.climb_best, 0.0)
+        return gain / self.dt * self._stepping_aid_on()
 
     def _reward_stairs_hop_ref(self):
         # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): a reference hop for a box
@@ -1099,9 +1118,9 @@ class WheelLeggedEnv:
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
-                     "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer")
+                     "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer", "climb_best")
     # absent from older checkpoints: each starts from its reset value
-    _STATE_ADDED_LATER = ("wheel_air_time", "stall_anchor", "stall_timer")
+    _STATE_ADDED_LATER = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best")
     _SIM_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
 
     def state_dict(self) -> dict:

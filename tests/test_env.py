@@ -137,6 +137,29 @@ def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed()
     assert "stairs_climbed" not in c._episode_stats(np.arange(7))   # curriculum: distance moves levels instead
 
 
+def test_stairs_climb_pays_new_height_under_both_wheels_once():
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_climb=1.0"), lanes=[LANE])
+    e.reset()
+    x0 = np.broadcast_to(e.stairs_start_x, (3,))             # the first 0.16 m riser of each robot's lane
+    ground = e._ground_under_wheels()
+    assert e.climb_best == pytest.approx(ground)              # the ratchet starts at the spawn ground
+    e.commands[:, 0] = 0.5
+    # robot 0: both wheels over tread 1 (+0.16 m); robot 1: one wheel still before the riser; robot 2: over
+    # tread 2 (+0.32 m) but already credited with it
+    e.wheel_pos_w[0, :, 0] = x0[0] + 0.1
+    e.wheel_pos_w[1, :, 0] = [x0[1] + 0.1, x0[1] - 0.1]
+    e.wheel_pos_w[2, :, 0] = x0[2] + 0.4
+    e.climb_best[2] = ground[2] + 0.32
+    assert e._reward_stairs_climb() == pytest.approx([0.16 / e.dt, 0.0, 0.0])
+    e.commands[0, 0] = 0.05                                   # the command gate of the aids
+    assert e._reward_stairs_climb()[0] == 0.0
+    # the step moves the ratchet up to the ground under the wheels, never down
+    e.reset()
+    e.climb_best[:] = -1.0
+    e.step(np.zeros((3, 8), np.float32))
+    assert e.climb_best == pytest.approx(e._ground_under_wheels())
+
+
 def test_riser_distance_and_the_reference_hop_on_a_box_lane():
     e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_hop_ref=2.0", *HOP_REF), lanes=[LANE])
     e.reset()
