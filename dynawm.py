@@ -394,6 +394,23 @@ class DynaWM:
         nn.utils.clip_grad_norm_(self.params[name], self.alg["max_grad_norm"])
         opt.step()
 
+    def _hop_bc_step(self, mb_priv_t, mb_hist, mb_obs_t, mb_ref_t, mb_mean_old_t, logs) -> None:
+        """Not in the paper (hop_bc_coef > 0): imitate the reference hop where it is defined, a step of its own
+        optimizer at a fixed rate, so that the KL schedule of the PPO step does not brake it; with hop_bc_anchor,
+        every other entry is held at the rollout's mean (pre-update). Teacher rows only: the teacher sees the riser
+        in its height scan; a student's zˢ does not show the distance to it, and imitating there pulled the actor
+        into the crouch everywhere (every robot fell in 0.4 s)."""
+        ag, alg = self.agent, self.alg
+        mean = ag.actor(ag.policy_latent(mb_priv_t, mb_hist), mb_obs_t)
+        L_hop_bc = hop_bc_loss(mean, mb_ref_t)
+        L_imitate = L_hop_bc
+        if alg["hop_bc_anchor"]:
+            L_hop_anchor = hop_anchor_loss(mean, mb_ref_t, mb_mean_old_t)
+            L_imitate = L_imitate + alg["hop_bc_anchor"] * L_hop_anchor
+            logs["loss_hop_anchor"].append(L_hop_anchor.item())
+        self._step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
+        logs["loss_hop_bc"].append(L_hop_bc.item())
+
     def _adapt_lr(self, kl: float) -> None:
         """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps.
 
@@ -490,21 +507,9 @@ class DynaWM:
                 self._step("value", "loss_value", L_value)
                 logs["loss_value"].append(L_value.item())
 
-                # not in the paper (hop_bc_coef > 0): imitate the reference hop where it is defined, a step of its
-                # own optimizer at a fixed rate, so that the KL schedule of the PPO step does not brake it. Teacher
-                # rows only: the teacher sees the riser in its height scan; a student's zˢ does not show the distance
-                # to it, and imitating there pulled the actor into the crouch everywhere (every robot fell in 0.4 s).
-                if "hop_bc" in self.optimizers:
-                    mb_z = ag.policy_latent(None if mb_priv is None else mb_priv[:n_t], mb_hist)
-                    mb_mean_t = ag.actor(mb_z, mb_obs[:n_t])
-                    L_hop_bc = hop_bc_loss(mb_mean_t, b_ref[mb_t])
-                    L_imitate = L_hop_bc
-                    if alg["hop_bc_anchor"]:      # everything else keeps the rollout's mean (b_mean, pre-update)
-                        L_hop_anchor = hop_anchor_loss(mb_mean_t, b_ref[mb_t], b_mean[mb_t])
-                        L_imitate = L_imitate + alg["hop_bc_anchor"] * L_hop_anchor
-                        logs["loss_hop_anchor"].append(L_hop_anchor.item())
-                    self._step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
-                    logs["loss_hop_bc"].append(L_hop_bc.item())
+                if "hop_bc" in self.optimizers:      # not in the paper: the reference-hop imitation step
+                    self._hop_bc_step(None if mb_priv is None else mb_priv[:n_t], mb_hist, mb_obs[:n_t],
+                                      b_ref[mb_t], b_mean[mb_t], logs)
 
         # ---- Alg. 1 lines 14-18: student epochs on D^s ----
         if b_idx_s.numel():

@@ -562,6 +562,7 @@ class WheelLeggedEnv:
                 raise ConfigError(f"env.rewards.scales: no reward term '{name}'")
         # a term weighted 0 is neither computed nor logged (legged_gym), so an unused aid costs nothing
         self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
+        self._climb_on = "stairs_climb" in self.reward_terms     # keep the climb_best ratchet only then
 
         # -- per-robot state ---------------------------------------------------------------------
         self.commands = np.zeros((N, 2))            # v_x (m/s), omega_z (rad/s)
@@ -635,7 +636,8 @@ class WheelLeggedEnv:
         """Reset every robot; return the observation dict."""
         self._reset_robots(np.arange(self.num_envs))
         self._refresh_state()
-        self.climb_best[:] = self._ground_under_wheels()
+        if self._climb_on:
+            self.climb_best[:] = self._ground_under_wheels()
         self._update_heading_command()
         return self._observe(np.arange(self.num_envs), self._height_scan())
 
@@ -684,7 +686,8 @@ class WheelLeggedEnv:
         terms[unstable] = 0.0
         reward = terms.sum(1)
         self.episode_sums += terms
-        self.climb_best = np.maximum(self.climb_best, self._ground_under_wheels())   # after stairs_climb paid
+        if self._climb_on:                                  # after stairs_climb has paid this step
+            self.climb_best = np.maximum(self.climb_best, self._ground_under_wheels())
 
         time_out = self.episode_step >= self.max_episode_length
         terminated = self._terminated() | unstable
@@ -704,7 +707,8 @@ class WheelLeggedEnv:
             self._update_curriculum(ids)
             self._reset_robots(ids)
             self._refresh_state(ids)
-            self.climb_best[ids] = self._ground_under_wheels()[ids]
+            if self._climb_on:
+                self.climb_best[ids] = self._ground_under_wheels(ids)
             scan[ids] = self._height_scan(ids)
 
         resample = np.flatnonzero(self.command_timer >= self.cfg["commands"]["resample_time_s"])
@@ -872,16 +876,19 @@ class WheelLeggedEnv:
         # while v_x is commanded, each wheel off the ground earns its height above the terrain under its
         # centre, up to clearance_max and divided by it (0..2 per robot): a riser h needs h of clearance.
         r = self.cfg["rewards"]
-        w = self.wheel_pos_w
-        h = w[..., 2] - self.wheel_radius - self.terrain.height_at(w[..., 0], w[..., 1])
+        h = self.wheel_pos_w[..., 2] - self.wheel_radius - self._wheel_ground()
         lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
         return lifted.sum(1) * self._stepping_aid_on()
 
-    def _ground_under_wheels(self) -> np.ndarray:
-        """(N,) m, the lower of the terrain heights under the two wheels' centres: a wheel's centre is over a
+    def _wheel_ground(self, ids=slice(None)) -> np.ndarray:
+        """(n, 2) m, the terrain height under each wheel's centre (robots `ids`)."""
+        w = self.wheel_pos_w[ids]
+        return self.terrain.height_at(w[..., 0], w[..., 1])
+
+    def _ground_under_wheels(self, ids=slice(None)) -> np.ndarray:
+        """(n,) m, the lower of the terrain heights under the two wheels' centres: a wheel's centre is over a
         tread only once that wheel has climbed its riser."""
-        w = self.wheel_pos_w
-        return self.terrain.height_at(w[..., 0], w[..., 1]).min(1)
+        return self._wheel_ground(ids).min(1)
 
     def _reward_stairs_climb(self):
         # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles, while v_x
@@ -926,7 +933,7 @@ class WheelLeggedEnv:
         yaw = yaw_of(self.base_quat)
         fwd = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[:, None, None, :]          # (N, 1, 1, 2)
         w = self.wheel_pos_w[..., :2]                                                 # (N, 2, 2)
-        ground = self.terrain.height_at(w[..., 0], w[..., 1])                         # (N, 2)
+        ground = self._wheel_ground()                                                 # (N, 2)
         ahead = np.arange(-self.wheel_radius, lookahead + 1e-9, RISER_SAMPLE)         # m past the wheel's front
         pts = w[:, :, None, :] + (self.wheel_radius + ahead)[None, None, :, None] * fwd   # (N, 2, K, 2)
         rise = self.terrain.height_at(pts[..., 0], pts[..., 1]) - ground[..., None] > min_rise

@@ -293,7 +293,7 @@ class Run:
             dynawm.check_layouts(ckpt, env)
             dynawm.load_networks(self.agent, ckpt)
             # the imitation step's optimizer starts afresh when this resume switches it on or changes its networks
-            bc_nets_changed = (ckpt["config"]["algorithm"].get("hop_bc_actor_only", False)
+            bc_nets_changed = (upgrade_config(ckpt["config"])[0]["algorithm"]["hop_bc_actor_only"]
                                != cfg["algorithm"]["hop_bc_actor_only"])
             for k, opt in self.trainer.optimizers.items():
                 if k == "hop_bc" and (k not in ckpt["optimizer"] or bc_nets_changed):
