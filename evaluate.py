@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import json
 import math
 import os
@@ -584,20 +585,25 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
 
 
 def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per_lane: int, seed: int,
-                      noise=False, overrides=(), tread=0.32, num_steps=6, command_vx=0.4, episode_s=14.0) -> dict:
+                      noise=False, overrides=(), tread=0.32, num_steps=6, command_vx=0.4, episode_s=14.0,
+                      mixes=(1.0,)) -> dict:
     """Play the config's reference hop over the teacher on box stairs, one lane per riser: the teacher drives
     (wheels, abad) and the hips and knees follow env.hop_ref_actions near each riser. A check that the
-    stairs_hop_ref aid rewards a motion that climbs at all; not a policy. Per robot, over its first episode:
-    lane, the highest tread reached with both wheels on it (0..num_steps), whether it fell, and on the step
-    before the fall its projected gravity along the base x (> 0: pitched nose-down) and its speed up the stairs
-    (world x, m/s, an exponential mean over the last ~0.5 s, so that the tip itself weighs little)."""
+    stairs_hop_ref aid rewards a motion that climbs at all; not a policy. With mixes other than 1 the robots
+    execute the training's action mix (1 - β_mix)·a + β_mix·a_ref there instead (dynawm.DynaWM.collect), one
+    group of agents_per_lane robots per (β_mix, riser): how much of the reference the policy still needs.
+    Per robot, over its first episode: lane, β_mix, the highest tread reached with both wheels on it
+    (0..num_steps), whether it fell, and on the step before the fall its projected gravity along the base x
+    (> 0: pitched nose-down) and its speed up the stairs (world x, m/s, an exponential mean over the last
+    ~0.5 s, so that the tip itself weighs little)."""
     lanes = [_lane(tread, h, num_steps) for h in risers]
     c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides)
-    n = len(lanes) * agents_per_lane
+    n = len(lanes) * len(mixes) * agents_per_lane
     env = make_env(c, n, seed, ckpt)
     act = make_actor(agent, choose_policy(agent, "teacher"))
     rw = env.cfg["rewards"]
-    lane = np.arange(n) % len(lanes)
+    lane = np.arange(n) % len(lanes)                     # robots alternate lanes, then mixes
+    mix = np.asarray(mixes, dtype=float)[(np.arange(n) // len(lanes)) % len(mixes)]
     riser = np.asarray(risers, dtype=float)[lane]
     first_riser = np.broadcast_to(env.stairs_start_x, (n,))
     reached, fell, alive = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool)
@@ -605,7 +611,8 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     obs = env.reset()
     for _ in range(int(episode_s / env.dt) - 1):
         ref = env.hop_ref_actions()                      # NaN outside the zones: the teacher's action stays
-        a = np.where(np.isnan(ref), act(obs), ref).astype(np.float32)
+        a = act(obs)
+        a = np.where(np.isnan(ref), a, (1.0 - mix[:, None]) * a + mix[:, None] * ref).astype(np.float32)
         vx += (env.dt / 0.5) * (env.last_base_vel_w[:, 0] - vx)   # world velocity of the latest step
         gx = env.projected_gravity[:, 0].copy()          # taken before the step: a fallen robot is reset in it
         obs, _, done, info = env.step(a)
@@ -619,7 +626,8 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         past = env.wheel_pos_w[:, :, 0].min(1) > first_riser + (k - 1) * tread
         level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
         reached = np.where(alive & past & level, np.maximum(reached, k), reached)
-    return {"lane": lane, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx, "fall_vx": fall_vx,
+    return {"lane": lane, "mix": mix, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx,
+            "fall_vx": fall_vx,
             "num_steps": num_steps, "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
             "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
 
@@ -1538,13 +1546,14 @@ def reference_hop_report(a, log) -> dict:
     cfg, agent, ckpt = load_agent(a.checkpoint)
     risers = a.risers or [0.12]
     agents = a.agents_given or 16
-    res = run_reference_hop(agent, ckpt, cfg["env"], risers, agents, a.seed, noise=a.noise, overrides=a.set)
+    res = run_reference_hop(agent, ckpt, cfg["env"], risers, agents, a.seed, noise=a.noise, overrides=a.set,
+                            mixes=a.hop_mix)
     rows = []
-    for i, h in enumerate(risers):
-        sel = res["lane"] == i
+    for beta, (i, h) in itertools.product(a.hop_mix, enumerate(risers)):
+        sel = (res["lane"] == i) & (res["mix"] == beta)
         t = res["treads"][sel]
         f = sel & res["fell"]
-        rows.append({"riser_m": h, "robots": int(sel.sum()), "mean_treads": float(t.mean()),
+        rows.append({"hop_mix": beta, "riser_m": h, "robots": int(sel.sum()), "mean_treads": float(t.mean()),
                      "reached_first": float(np.mean(t >= 1)), "reached_top": float(np.mean(t == res["num_steps"])),
                      "fell": float(np.mean(res["fell"][sel])),
                      # of the robots that fell: nose-down (projected gravity x > 0.5) and speed, before the fall
@@ -1553,13 +1562,14 @@ def reference_hop_report(a, log) -> dict:
     print(f"reference hop (zones {res['zones']} m, knee {res['knee']} rad, hip lean {res['lean']} rad) over the "
           f"teacher of {a.checkpoint}; {res['tread']} m treads, {res['num_steps']} steps, v_x {res['command_vx']} m/s, "
           f"noise {'on' if a.noise else 'off'}")
-    print("| riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell | of those, "
-          "nose-down | their speed (m/s) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| β_mix | riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell | "
+          "of those, nose-down | their speed (m/s) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         down = "–" if r["fell_nose_down"] is None else f"{100 * r['fell_nose_down']:.0f} %"
         vx = "–" if r["fall_vx_m_s"] is None else f"{r['fall_vx_m_s']:.2f}"
-        print(f"| {r['riser_m']:.2f} | {r['robots']} | {r['mean_treads']:.2f} | {100 * r['reached_first']:.0f} % | "
+        print(f"| {r['hop_mix']:g} | {r['riser_m']:.2f} | {r['robots']} | {r['mean_treads']:.2f} | "
+              f"{100 * r['reached_first']:.0f} % | "
               f"{100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % | {down} | {vx} |")
     out = a.out or _default_out(a.checkpoint)
     os.makedirs(out, exist_ok=True)
@@ -1578,6 +1588,17 @@ def _riser_list(text: str) -> list:
     if not risers or min(risers) <= 0 or max(risers) > 0.4:
         raise argparse.ArgumentTypeError(f"--risers: heights must lie in (0, 0.4] m, got '{text}'")
     return risers
+
+
+def _mix_list(text: str) -> list:
+    """argparse type of --hop-mix: comma-separated, distinct action mix weights in [0, 1]."""
+    try:
+        mixes = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--hop-mix takes comma-separated weights, e.g. 0,0.5,1, got '{text}'")
+    if min(mixes) < 0 or max(mixes) > 1 or len(set(mixes)) < len(mixes):
+        raise argparse.ArgumentTypeError(f"--hop-mix: distinct weights in [0, 1], got '{text}'")
+    return mixes
 
 
 def main(argv=None) -> int:
@@ -1612,6 +1633,9 @@ def main(argv=None) -> int:
     p.add_argument("--reference-hop", action="store_true",
                    help="only play the config's reference hop (env.rewards.hop_ref_*) over the teacher on box "
                         "stairs (--risers, default 0.12; 32 cm treads, 6 steps) and report the treads reached")
+    p.add_argument("--hop-mix", type=_mix_list, default=[1.0], metavar="B[,B...]",
+                   help="with --reference-hop: the action mix weights β_mix in [0, 1] to play, one group of robots "
+                        "each (1 = the reference alone in its zones, the default; 0 = the teacher alone)")
     a = p.parse_args(argv)
     if a.runs is not None and a.runs < 1 or a.agents is not None and a.agents < 1:
         p.error("--runs and --agents must be >= 1")
@@ -1619,6 +1643,8 @@ def main(argv=None) -> int:
         p.error("--risers sets Table II's stairs grid, which --probe-only does not run")
     a.max_time_s = 4.0 if a.quick else None
     a.runs = a.runs or (1 if a.quick else 5)
+    if a.hop_mix != [1.0] and not a.reference_hop:
+        p.error("--hop-mix goes with --reference-hop")
     if a.reference_hop and (a.policy == "student" or a.probe_only or a.compare):
         p.error("--reference-hop plays over the teacher alone; it takes no --policy student, --probe-only or --compare")
     a.agents_given = a.agents

@@ -369,19 +369,27 @@ def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
 
 def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
     # the shipped teacher alone stops at a 12 cm box riser (README); with the reference hop its two robots
-    # (noise off: alike) land on a tread. Zones below -1 m switch the reference off.
+    # (noise off: alike) land on a tread. Zones below -1 m switch the reference off, and so does β_mix = 0.
     ckpt = os.path.join(ROOT, "checkpoints", "dynawm.pt")
     base = ["evaluate.py", ckpt, "--reference-hop", "--agents", "2", "--risers", "0.12", "--set", "env.sim.nthread=1"]
     rows = {}
-    for name, extra in (("on", []), ("off", ["--set", "env.rewards.hop_ref_zones=[-1.0,-1.0,-1.0]"])):
+    for name, extra in (("on", ["--hop-mix", "0,1"]), ("off", ["--set", "env.rewards.hop_ref_zones=[-1.0,-1.0,-1.0]"])):
         r = _run([*base, *extra, "--out", str(tmp_path / name)])
         assert r.returncode == 0, r.stderr[-2000:]
-        rows[name] = json.loads((tmp_path / name / "reference_hop.json").read_text())["rows"][0]
-        assert rows[name]["riser_m"] == 0.12 and rows[name]["robots"] == 2
-    assert rows["off"]["mean_treads"] == 0.0 and rows["off"]["fell"] == 0.0
-    assert rows["off"]["fell_nose_down"] is None and rows["off"]["fall_vx_m_s"] is None   # nobody fell
-    assert rows["on"]["reached_first"] == 1.0
-    if rows["on"]["fell"]:                    # the fall's pitch and speed come from the step before it
-        assert rows["on"]["fell_nose_down"] in (0.0, 0.5, 1.0) and abs(rows["on"]["fall_vx_m_s"]) < 10.0
+        rows[name] = json.loads((tmp_path / name / "reference_hop.json").read_text())["rows"]
+        assert all(row["riser_m"] == 0.12 and row["robots"] == 2 for row in rows[name])
+    (off,), (mix0, on) = rows["off"], rows["on"]
+    assert off["hop_mix"] == 1.0 and (mix0["hop_mix"], on["hop_mix"]) == (0.0, 1.0)
+    for row in (off, mix0):                   # the teacher alone: stalls at the riser, nobody falls
+        assert row["mean_treads"] == 0.0 and row["fell"] == 0.0
+        assert row["fell_nose_down"] is None and row["fall_vx_m_s"] is None
+    assert on["reached_first"] == 1.0
+    if on["fell"]:                            # the fall's pitch and speed come from the step before it
+        assert on["fell_nose_down"] in (0.0, 0.5, 1.0) and abs(on["fall_vx_m_s"]) < 10.0
     r = _run([*base, "--policy", "student"])
     assert r.returncode == 2 and "--reference-hop plays over the teacher alone" in r.stderr
+    for bad in (["--hop-mix", "0,1.5"], ["--hop-mix", "0.5,0.5"]):
+        r = _run([*base, *bad])
+        assert r.returncode == 2 and "--hop-mix: distinct weights in [0, 1]" in r.stderr
+    r = _run(["evaluate.py", ckpt, "--hop-mix", "0.5"])
+    assert r.returncode == 2 and "--hop-mix goes with --reference-hop" in r.stderr
