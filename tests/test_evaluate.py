@@ -344,6 +344,7 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
+SHIPPED_ITERATION = {"dynawm-hop.pt": 2000}    # README "Results"; every other one is iteration 600
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -352,7 +353,7 @@ def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
     path = os.path.join(ROOT, "checkpoints", name)
     assert os.path.getsize(path) < 4e6
     cfg, agent, ckpt = ev.load_agent(path)
-    assert "optimizer" not in ckpt and ckpt["iteration"] == 600
+    assert "optimizer" not in ckpt and ckpt["iteration"] == SHIPPED_ITERATION.get(name, 600)
     c = cfg["env"]
     c["terrain"]["mode"] = "flat"
     c["randomization"]["enabled"] = False
@@ -393,3 +394,14 @@ def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
         assert r.returncode == 2 and "--hop-mix: distinct weights in [0, 1]" in r.stderr
     r = _run(["evaluate.py", ckpt, "--hop-mix", "0.5"])
     assert r.returncode == 2 and "--hop-mix goes with --reference-hop" in r.stderr
+
+
+def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
+    # README "Handing the reference over slowly": the teacher of dynawm-hop.pt, with no reference (β_mix = 0),
+    # reaches the top of a 12 cm flight of 6 box steps, where the teacher of dynawm.pt stalls (test above)
+    ckpt = os.path.join(ROOT, "checkpoints", "dynawm-hop.pt")
+    r = _run(["evaluate.py", ckpt, "--reference-hop", "--hop-mix", "0", "--agents", "2", "--risers", "0.12",
+              "--set", "env.sim.nthread=1", "--out", str(tmp_path)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    (row,) = json.loads((tmp_path / "reference_hop.json").read_text())["rows"]
+    assert row["hop_mix"] == 0.0 and row["robots"] == 2 and row["reached_top"] == 1.0
