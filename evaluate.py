@@ -627,9 +627,8 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
         reached = np.where(alive & past & level, np.maximum(reached, k), reached)
     return {"lane": lane, "mix": mix, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx,
-            "fall_vx": fall_vx,
-            "num_steps": num_steps, "tread": tread, "command_vx": command_vx, "zones": list(rw["hop_ref_zones"]),
-            "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
+            "fall_vx": fall_vx, "num_steps": num_steps, "tread": tread, "command_vx": command_vx,
+            "zones": list(rw["hop_ref_zones"]), "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
 
 
 def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
@@ -1569,8 +1568,8 @@ def reference_hop_report(a, log) -> dict:
         down = "–" if r["fell_nose_down"] is None else f"{100 * r['fell_nose_down']:.0f} %"
         vx = "–" if r["fall_vx_m_s"] is None else f"{r['fall_vx_m_s']:.2f}"
         print(f"| {r['hop_mix']:g} | {r['riser_m']:.2f} | {r['robots']} | {r['mean_treads']:.2f} | "
-              f"{100 * r['reached_first']:.0f} % | "
-              f"{100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % | {down} | {vx} |")
+              f"{100 * r['reached_first']:.0f} % | {100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % | "
+              f"{down} | {vx} |")
     out = a.out or _default_out(a.checkpoint)
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, "reference_hop.json"), {"rows": rows, "zones": res["zones"], "knee": res["knee"],
@@ -1633,7 +1632,7 @@ def main(argv=None) -> int:
     p.add_argument("--reference-hop", action="store_true",
                    help="only play the config's reference hop (env.rewards.hop_ref_*) over the teacher on box "
                         "stairs (--risers, default 0.12; 32 cm treads, 6 steps) and report the treads reached")
-    p.add_argument("--hop-mix", type=_mix_list, default=[1.0], metavar="B[,B...]",
+    p.add_argument("--hop-mix", type=_mix_list, metavar="B[,B...]",
                    help="with --reference-hop: the action mix weights β_mix in [0, 1] to play, one group of robots "
                         "each (1 = the reference alone in its zones, the default; 0 = the teacher alone)")
     a = p.parse_args(argv)
@@ -1643,8 +1642,9 @@ def main(argv=None) -> int:
         p.error("--risers sets Table II's stairs grid, which --probe-only does not run")
     a.max_time_s = 4.0 if a.quick else None
     a.runs = a.runs or (1 if a.quick else 5)
-    if a.hop_mix != [1.0] and not a.reference_hop:
+    if a.hop_mix is not None and not a.reference_hop:
         p.error("--hop-mix goes with --reference-hop")
+    a.hop_mix = a.hop_mix or [1.0]
     if a.reference_hop and (a.policy == "student" or a.probe_only or a.compare):
         p.error("--reference-hop plays over the teacher alone; it takes no --policy student, --probe-only or --compare")
     a.agents_given = a.agents

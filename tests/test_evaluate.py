@@ -392,8 +392,9 @@ def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
     for bad in (["--hop-mix", "0,1.5"], ["--hop-mix", "0.5,0.5"]):
         r = _run([*base, *bad])
         assert r.returncode == 2 and "--hop-mix: distinct weights in [0, 1]" in r.stderr
-    r = _run(["evaluate.py", ckpt, "--hop-mix", "0.5"])
-    assert r.returncode == 2 and "--hop-mix goes with --reference-hop" in r.stderr
+    for alone in ("0.5", "1"):
+        r = _run(["evaluate.py", ckpt, "--hop-mix", alone])
+        assert r.returncode == 2 and "--hop-mix goes with --reference-hop" in r.stderr
 
 
 def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
