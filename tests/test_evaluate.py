@@ -344,7 +344,7 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
-SHIPPED_ITERATION = {"dynawm-hop.pt": 2000}    # README "Results"; every other one is iteration 600
+SHIPPED_ITERATION = {"dynawm-hop.pt": 2300}    # README "Results"; every other one is iteration 600
 
 
 @pytest.mark.parametrize("name", SHIPPED)
