@@ -620,18 +620,25 @@ def read_checkpoint(path: str) -> dict:
     return ckpt
 
 
-def load_networks(agent: Agent, ckpt: dict) -> None:
-    """Load ckpt["model"] into agent, with a one-line ValueError when they do not match."""
+STUDENT_NETWORKS = ("student_encoder", "target_encoder", "predictor")   # θˢ, θ̂ˢ, ξ: what --new-student re-draws
+
+
+def load_networks(agent: Agent, ckpt: dict, skip: tuple = ()) -> None:
+    """Load ckpt["model"] into agent, with a one-line ValueError when they do not match; networks named in
+    `skip` keep their fresh initialization (train.py --new-student)."""
     nets = agent.networks()
-    if set(nets) != set(ckpt["model"]):
+    if set(nets) - set(skip) != set(ckpt["model"]) - set(skip):
         raise ValueError(f"checkpoint networks {sorted(ckpt['model'])} do not match its config "
                          f"(variant {agent.method} needs {sorted(nets)})")
     for name, m in nets.items():
+        if name in skip:
+            continue
         try:
             m.load_state_dict(ckpt["model"][name])
         except RuntimeError as e:
             detail = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-            raise ValueError(f"checkpoint network {name!r} does not match its config: {detail[-1]}") from None
+            hint = " (train.py --new-student starts the student afresh)" if name in STUDENT_NETWORKS else ""
+            raise ValueError(f"checkpoint network {name!r} does not match its config: {detail[-1]}{hint}") from None
 
 
 def build_agent(ckpt: dict, device="cpu") -> Agent:

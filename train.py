@@ -57,6 +57,10 @@ def parse_args(argv):
     p.add_argument("--new-env", action="store_true",
                    help="with --resume: continue networks, optimizers and iteration count on a freshly built and "
                         "reset environment (e.g. after --set env.terrain...), instead of restoring its state")
+    p.add_argument("--new-student", action="store_true",
+                   help="with --resume --new-env: keep teacher encoder, actor, critic and world model, and train the "
+                        "student encoder, its momentum target and predictor from a fresh start (e.g. with --set "
+                        "env.observation.history_len=10)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still go to metrics.csv)")
     p.add_argument("--plot", nargs="+", metavar="RUN_DIR",
                    help="only plot: overlay the training curves of these run folders into --out (no training)")
@@ -271,6 +275,8 @@ class Run:
     def __init__(self, args):
         if args.new_env and not args.resume:
             raise ConfigError("--new-env needs --resume")
+        if args.new_student and not args.new_env:   # a new history length cannot take the saved robot histories
+            raise ConfigError("--new-student needs --resume and --new-env")
         ckpt = dynawm.read_checkpoint(args.resume) if args.resume else None
         if ckpt is not None and "optimizer" not in ckpt:
             raise ValueError(f"{args.resume} is a slim checkpoint (no optimizer/env state); resume needs a full one")
@@ -291,12 +297,17 @@ class Run:
         self.start, self.wall_offset, self.t_start = 0, 0.0, time.time()
         if ckpt is not None:
             dynawm.check_layouts(ckpt, env)
-            dynawm.load_networks(self.agent, ckpt)
+            if args.new_student and not self.agent.has_student_group:
+                raise ConfigError(f"--new-student: method {self.agent.method} has no distilled student")
+            fresh = dynawm.STUDENT_NETWORKS if args.new_student else ()
+            dynawm.load_networks(self.agent, ckpt, skip=fresh)
             # the imitation step's optimizer starts afresh when this resume switches it on or changes its networks
             bc_nets_changed = (upgrade_config(ckpt["config"])[0]["algorithm"]["hop_bc_actor_only"]
                                != cfg["algorithm"]["hop_bc_actor_only"])
             for k, opt in self.trainer.optimizers.items():
                 if k == "hop_bc" and (k not in ckpt["optimizer"] or bc_nets_changed):
+                    continue
+                if k == "student" and args.new_student:  # Adam moments of the old θˢ, ξ do not fit the new ones
                     continue
                 opt.load_state_dict(ckpt["optimizer"][k])
             set_rng_state(ckpt["rng"])

@@ -273,3 +273,32 @@ def test_resume_can_switch_on_the_reference_hop_imitation(tmp_path):
                            "--run-dir", d) == 0
     ck = torch.load(last, weights_only=True)
     assert 0 < len(ck["optimizer"]["hop_bc"]["param_groups"][0]["params"]) < n_all
+
+
+def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys):
+    d, e = str(tmp_path / "d"), str(tmp_path / "e")
+    assert main_in_process("--iterations", "2", "--run-dir", d) == 0
+    last = os.path.join(d, "checkpoints", "last.pt")
+    before = torch.load(last, weights_only=True)
+    capsys.readouterr()
+    longer = ["--set", "env.observation.history_len=7", "--iterations", "3", "--run-dir", e]
+    # a longer history does not fit the saved student: one line naming the network and --new-student
+    assert main_in_process("--resume", last, "--new-env", *longer) == 2
+    err = capsys.readouterr().err.strip()
+    assert "student_encoder" in err and "--new-student" in err and len(err.splitlines()) == 1, err
+    assert main_in_process("--resume", last, "--new-student", *longer) == 2
+    assert "--new-student needs --resume and --new-env" in capsys.readouterr().err
+    # with --new-student: the teacher side continues its weights and Adam state, the student restarts
+    torch.manual_seed(0)
+    assert main_in_process("--resume", last, "--new-env", "--new-student", *longer) == 0
+    after = torch.load(os.path.join(e, "checkpoints", "last.pt"), weights_only=True)
+    w = lambda ck, net: next(iter(ck["model"][net].values()))
+    assert w(after, "student_encoder").shape[1] == 7 * w(before, "student_encoder").shape[1] // 5
+    assert w(after, "predictor").shape == w(before, "predictor").shape
+    step = lambda ck, k: float(ck["optimizer"][k]["state"][0]["step"])
+    assert step(after, "ppo") == step(before, "ppo") + 2 * 2               # one more update: epochs x minibatches
+    assert step(after, "student") == 2 * 2                                 # a fresh Adam: one update's steps
+    assert after["config"]["env"]["observation"]["history_len"] == 7
+    # kept networks moved by at most 4 Adam steps (|Δ| ≤ lr ≈ 1e-3 each), not re-drawn (|Δ| ~ 0.1 … 1)
+    for net in ("teacher_encoder", "actor", "critic", "world_model"):
+        assert max((after["model"][net][k] - v).abs().max() for k, v in before["model"][net].items()) < 0.05, net
