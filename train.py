@@ -116,21 +116,25 @@ def resolve_config(args, ckpt=None) -> dict:
 
 
 class EpisodeStats:
-    """Per-robot episode return/length bookkeeping and per-iteration means of the env's episode info."""
+    """Per-robot episode return/length bookkeeping and per-iteration means of the env's episode info;
+    `is_student` (bool per robot, CTS) also gives the student group's own mean return."""
 
-    def __init__(self, num_envs: int):
+    def __init__(self, num_envs: int, is_student=None):
         self.ret = np.zeros(num_envs)
+        self.is_student = np.zeros(num_envs, bool) if is_student is None else np.asarray(is_student, bool)
         self.recent = deque(maxlen=100)                  # returns of the last 100 episodes (progress bar)
         self.reset_iteration()
 
     def reset_iteration(self):
         self.ep_returns, self.ep_info, self.unstable, self.terrain_level = [], [], 0, float("nan")
+        self.ep_returns_student = []
 
     def on_step(self, obs, reward, done, info):
         self.ret += reward
         if done.any():
             finished = self.ret[done]
             self.ep_returns.extend(finished.tolist())
+            self.ep_returns_student.extend(self.ret[done & self.is_student].tolist())
             self.recent.extend(finished.tolist())
             self.ret[done] = 0.0
         if info["episode"]:
@@ -143,6 +147,8 @@ class EpisodeStats:
         is the env's terrain_level_by_type() at the iteration's end."""
         out = {"episodes": len(self.ep_returns), "num_unstable": self.unstable, "terrain_level": self.terrain_level,
                "ep_return": np.mean(self.ep_returns) if self.ep_returns else ""}
+        if self.is_student.any():      # the deployed policy's group (students act on E_θˢ)
+            out["ep_return_student"] = np.mean(self.ep_returns_student) if self.ep_returns_student else ""
         if len(level_by_type) > 1:     # curriculum: the level on each terrain type
             out.update({f"terrain_level_{k}": v for k, v in level_by_type.items()})
         keys = {k for d in self.ep_info for k in d if k != "terrain_level"}
@@ -178,7 +184,8 @@ def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
 
 def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
     """curves.png as the paper's training-curves figure: prediction loss, episode reward, terrain level
-    (mean, and dashed the stairs-up tiles'), PC-correlation (teacher solid, student dashed).
+    (mean, and dashed the stairs-up tiles'), PC-correlation (teacher solid, student dashed); the student
+    group's episode reward is dashed beside the mean.
 
     `metrics_paths`: one metrics.csv, or several runs to overlay (one colour each, named by `labels`).
     """
@@ -200,7 +207,7 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
         return [p[0] for p in pts], [p[1] for p in pts]
 
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    panels = [("(a) prediction loss L_pred", [("loss_pred", "-")]), ("(b) episode reward", [("ep_return", "-")]),
+    panels = [("(a) prediction loss L_pred", [("loss_pred", "-")]), ("(b) episode reward", [("ep_return", "-"), ("ep_return_student", "--")]),
               ("(c) terrain level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
               ("(d) PC-correlation (height)", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")])]
     for ax, (title, keys) in zip(axes, panels):
@@ -293,7 +300,7 @@ class Run:
         self.agent = dynawm.Agent(cfg, env.num_obs, env.num_privileged, env.history_len, env.num_actions).to(device)
         self.trainer = dynawm.DynaWM(self.agent, cfg, env.num_envs, device)
         self.variant, self.device = dynawm.variant_name(cfg), device
-        self.stats = EpisodeStats(env.num_envs)
+        self.stats = EpisodeStats(env.num_envs, self.trainer.is_student.cpu().numpy())
         self.start, self.wall_offset, self.t_start = 0, 0.0, time.time()
         if ckpt is not None:
             dynawm.check_layouts(ckpt, env)

@@ -302,3 +302,17 @@ def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys)
     # kept networks moved by at most 4 Adam steps (|Δ| ≤ lr ≈ 1e-3 each), not re-drawn (|Δ| ~ 0.1 … 1)
     for net in ("teacher_encoder", "actor", "critic", "world_model"):
         assert max((after["model"][net][k] - v).abs().max() for k, v in before["model"][net].items()) < 0.05, net
+
+
+def test_episode_stats_report_the_student_group_apart():
+    stats = train.EpisodeStats(4, is_student=[True, False, False, False])
+    info = {"episode": {}, "num_unstable": 0, "terrain_level": 0.0}
+    stats.on_step(None, np.array([1.0, 2.0, 3.0, 4.0]), np.zeros(4, bool), info)
+    stats.on_step(None, np.array([1.0, 1.0, 1.0, 1.0]), np.array([True, True, False, False]), info)
+    row = stats.row({})
+    assert row["episodes"] == 2 and row["ep_return"] == 2.5 and row["ep_return_student"] == 2.0
+    stats.reset_iteration()                                        # next iteration: only teachers finish
+    stats.on_step(None, np.array([5.0, 5.0, 5.0, 5.0]), np.array([False, False, True, False]), info)
+    row = stats.row({})
+    assert row["ep_return"] == 9.0 and row["ep_return_student"] == ""
+    assert "ep_return_student" not in train.EpisodeStats(2).row({})   # no student group (rma, robust)
