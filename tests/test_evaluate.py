@@ -344,7 +344,7 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
-SHIPPED_ITERATION = {"dynawm-hop.pt": 2300}    # README "Results"; every other one is iteration 600
+SHIPPED_ITERATION = {"dynawm-hop.pt": 3100}    # README "Results"; every other one is iteration 600
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -406,3 +406,14 @@ def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     (row,) = json.loads((tmp_path / "reference_hop.json").read_text())["rows"]
     assert row["hop_mix"] == 0.0 and row["robots"] == 2 and row["reached_top"] == 1.0
+
+
+def test_shipped_hop_student_climbs_the_table_ii_flights():
+    # README "Longer on the lanes": the deployed student of dynawm-hop.pt (blind: encoder on 5 steps of
+    # proprioception) climbs 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
+    # dynawm.pt's student reaches no 12 cm flight (README "Stairs")
+    cfg, agent, ckpt = dynawm.load_checkpoint(os.path.join(ROOT, "checkpoints", "dynawm-hop.pt"))
+    env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
+    lanes = [ev._lane(0.32, 0.12, 10), ev._lane(0.32, 0.16, 10)]
+    out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
+    assert list(out["outcome"]) == [ev.OUTCOME_SUCCESS] * 4, out["outcome"]
