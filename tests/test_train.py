@@ -215,12 +215,17 @@ def test_plot_overlays_runs_and_names_a_missing_one(tmp_path, capsys):
     assert "no metrics.csv in" in capsys.readouterr().err
 
 
-def test_new_env_resume_continues_networks_on_another_terrain(tmp_path, capsys):
-    d, e = str(tmp_path / "d"), str(tmp_path / "e")
+def two_iterations(tmp_path, capsys):
+    """A 2-iteration run in tmp_path/d: (its last.pt, that checkpoint loaded, a second run folder tmp_path/e)."""
+    d = str(tmp_path / "d")
     assert main_in_process("--iterations", "2", "--run-dir", d) == 0
     last = os.path.join(d, "checkpoints", "last.pt")
-    before = torch.load(last, weights_only=True)
     capsys.readouterr()
+    return last, torch.load(last, weights_only=True), str(tmp_path / "e")
+
+
+def test_new_env_resume_continues_networks_on_another_terrain(tmp_path, capsys):
+    last, before, e = two_iterations(tmp_path, capsys)
     # a changed terrain cannot take the saved robot states: one line naming --new-env
     code = main_in_process("--resume", last, "--set", "env.terrain.mode=curriculum",
                            "--set", "env.terrain.tile_size=2.0", "--iterations", "3", "--run-dir", e)
@@ -276,11 +281,7 @@ def test_resume_can_switch_on_the_reference_hop_imitation(tmp_path):
 
 
 def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys):
-    d, e = str(tmp_path / "d"), str(tmp_path / "e")
-    assert main_in_process("--iterations", "2", "--run-dir", d) == 0
-    last = os.path.join(d, "checkpoints", "last.pt")
-    before = torch.load(last, weights_only=True)
-    capsys.readouterr()
+    last, before, e = two_iterations(tmp_path, capsys)
     longer = ["--set", "env.observation.history_len=7", "--iterations", "3", "--run-dir", e]
     # a longer history does not fit the saved student: one line naming the network and --new-student
     assert main_in_process("--resume", last, "--new-env", *longer) == 2
