@@ -207,7 +207,8 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
         return [p[0] for p in pts], [p[1] for p in pts]
 
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    panels = [("(a) prediction loss L_pred", [("loss_pred", "-")]), ("(b) episode reward", [("ep_return", "-"), ("ep_return_student", "--")]),
+    panels = [("(a) prediction loss L_pred", [("loss_pred", "-")]),
+              ("(b) episode reward", [("ep_return", "-"), ("ep_return_student", "--")]),
               ("(c) terrain level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
               ("(d) PC-correlation (height)", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")])]
     for ax, (title, keys) in zip(axes, panels):
