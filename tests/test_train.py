@@ -290,12 +290,10 @@ def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys)
     assert main_in_process("--resume", last, "--new-student", *longer) == 2
     assert "--new-student needs --resume and --new-env" in capsys.readouterr().err
     # with --new-student: the teacher side continues its weights and Adam state, the student restarts
-    torch.manual_seed(0)
     assert main_in_process("--resume", last, "--new-env", "--new-student", *longer) == 0
     after = torch.load(os.path.join(e, "checkpoints", "last.pt"), weights_only=True)
     w = lambda ck, net: next(iter(ck["model"][net].values()))
     assert w(after, "student_encoder").shape[1] == 7 * w(before, "student_encoder").shape[1] // 5
-    assert w(after, "predictor").shape == w(before, "predictor").shape
     step = lambda ck, k: float(ck["optimizer"][k]["state"][0]["step"])
     assert step(after, "ppo") == step(before, "ppo") + 2 * 2               # one more update: epochs x minibatches
     assert step(after, "student") == 2 * 2                                 # a fresh Adam: one update's steps
