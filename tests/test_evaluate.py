@@ -412,7 +412,7 @@ def test_shipped_hop_student_climbs_the_table_ii_flights():
     # README "Longer on the lanes": the deployed student of dynawm-hop.pt (blind: encoder on 5 steps of
     # proprioception) climbs 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
     # dynawm.pt's student reaches no 12 cm flight (README "Stairs")
-    cfg, agent, ckpt = dynawm.load_checkpoint(os.path.join(ROOT, "checkpoints", "dynawm-hop.pt"))
+    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm-hop.pt"))
     env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
     lanes = [ev._lane(0.32, 0.12, 10), ev._lane(0.32, 0.16, 10)]
     out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
