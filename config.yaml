@@ -136,7 +136,7 @@ algorithm:
   world_model: res            # res (eq. 6, Dense-LayerNorm-Swish) | resnet (Res-WM) | mlp (MLP-WM) | off (w/o WM)
   momentum_target: true       # BYOL momentum target encoder (§III-B); false = CTS direct MSE (w/o MT)
   world_model_sees_action: true  # W_ω(zᵗ, s, a_t) instead of eq. 4's W_ω(zᵗ, s): s_{t+1} depends on a_t (notes)
-  student_every: 4            # robot i is a student if i % 4 == 0: 3 teachers : 1 student (§IV, 3000/1000)
+  student_every: 4            # the first ceil(N / 4) robots are students: 3 teachers : 1 student (§IV, 3000/1000)
   num_steps: 24               # control steps per robot per iteration (CTS / rsl_rl)
   gamma: 0.99                 # discount γ (eq. 1)
   gae_lambda: 0.95            # GAE λ (not the L_mse weight)

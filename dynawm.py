@@ -281,9 +281,11 @@ class DynaWM:
     def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
         self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)
         alg = self.alg
-        self.is_student = ((torch.arange(num_envs, device=self.device) % alg["student_every"] == 0)
-                           if agent.has_student_group else torch.zeros(num_envs, dtype=torch.bool,
-                                                                       device=self.device))
+        # the student group is the first ceil(N / student_every) robots, one block: the env puts robot i on
+        # terrain column i % n_columns, so a block meets every column alike, where "i % student_every == 0"
+        # missed every column of another residue (6 stairs lanes, student_every 4: students on lanes 0, 2, 4 only)
+        num_students = -(-num_envs // alg["student_every"]) if agent.has_student_group else 0
+        self.is_student = torch.arange(num_envs, device=self.device) < num_students
         self.env_teacher = (~self.is_student).nonzero().squeeze(1)
         self.env_student = self.is_student.nonzero().squeeze(1)
         ppo_enc = agent.student_encoder if agent.method == "robust" else agent.teacher_encoder

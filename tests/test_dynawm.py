@@ -252,7 +252,7 @@ def test_collect_groups_history_and_timeout_bootstrap():
         for p in ag.target_encoder.parameters():
             p.add_(1.0)
     env = FakeEnv(8)
-    assert tr.is_student.tolist() == [i % 4 == 0 for i in range(8)]
+    assert tr.is_student.tolist() == [i < 2 for i in range(8)]       # the first ceil(8 / 4) robots
     finals = []
     buf, _ = tr.collect(env, env.reset(), on_step=lambda *a: finals.append(env.final.copy()))
     # time-out of robot 1 at t=1: V_φ(final state), with the normalizer as it was then (stats only grow
@@ -265,8 +265,8 @@ def test_collect_groups_history_and_timeout_bootstrap():
     # students act through the online student encoder, teachers through the teacher encoder
     with torch.no_grad():
         m_s = ag.actor(ag.student_encoder(buf.hist[0, 0:1]), buf.obs[0, 0:1])
-        m_t = ag.actor(ag.teacher_encoder(buf.priv[0, 1:2]), buf.obs[0, 1:2])
-    assert torch.allclose(buf.mean[0, 0:1], m_s, atol=1e-6) and torch.allclose(buf.mean[0, 1:2], m_t, atol=1e-6)
+        m_t = ag.actor(ag.teacher_encoder(buf.priv[0, 2:3]), buf.obs[0, 2:3])
+    assert torch.allclose(buf.mean[0, 0:1], m_s, atol=1e-6) and torch.allclose(buf.mean[0, 2:3], m_t, atol=1e-6)
     assert buf.hist.shape == (4, 8, H, NUM_OBS)
     np.testing.assert_allclose(buf.terrain_label[0], env.terrain_label)
     # the buffer is reused: the next rollout (no time-outs in it) must not keep the old bootstrap value

@@ -295,6 +295,18 @@ def test_stair_lane_exact_riser_and_tread():
     assert e.stairs_top_x[1] == pytest.approx(2.0 + 10 * 0.26)
 
 
+def test_every_stairs_lane_trains_both_groups():
+    """6 lanes and 1 student in 4: "i % 4 == 0" put students on lanes 0, 2, 4 only; now 2 of 8 on each."""
+    import dynawm as D
+    lanes = [dict(LANE, riser=h, num_steps=2) for h in (0.06, 0.08, 0.10, 0.12, 0.14, 0.16)]
+    e = make_env(48, overrides=("env.terrain.mode=stairs",), lanes=lanes)
+    cfg = E.load_config(None, ())
+    tr = D.DynaWM(D.Agent(cfg, e.num_obs, e.num_privileged, e.history_len, e.num_actions), cfg, e.num_envs, "cpu")
+    students = tr.is_student.numpy()
+    assert np.bincount(e.terrain_type[students], minlength=6).tolist() == [2] * 6
+    assert np.bincount(e.terrain_type[~students], minlength=6).tolist() == [6] * 6
+
+
 def test_curriculum_stairs_tile_exact():
     e = make_env(6)
     T = e.terrain
