@@ -344,7 +344,7 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
-SHIPPED_ITERATION = {"dynawm-hop.pt": 3100}    # README "Results"; every other one is iteration 600
+SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "dynawm-hop-block.pt": 2900}  # README "Results"; the others 600
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -408,12 +408,22 @@ def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
     assert row["hop_mix"] == 0.0 and row["robots"] == 2 and row["reached_top"] == 1.0
 
 
-def test_shipped_hop_student_climbs_the_table_ii_flights():
-    # README "Longer on the lanes": the deployed student of dynawm-hop.pt (blind: encoder on 5 steps of
-    # proprioception) climbs 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
+@pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
+def test_shipped_hop_student_climbs_the_table_ii_flights(name):
+    # README "Longer on the lanes": the deployed students of the hop policies (blind: encoder on 5 steps of
+    # proprioception) climb 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
     # dynawm.pt's student reaches no 12 cm flight (README "Stairs")
-    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm-hop.pt"))
+    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", name))
     env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
     lanes = [ev._lane(0.32, 0.12, 10), ev._lane(0.32, 0.16, 10)]
     out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
     assert list(out["outcome"]) == [ev.OUTCOME_SUCCESS] * 4, out["outcome"]
+
+
+def test_shipped_hop_block_student_keeps_its_feet_on_flat_ground():
+    # README "The student group as one block": the student of dynawm-hop-block.pt tracks the training
+    # commands on flat ground for 20 s without a fall (8 robots, noise off); dynawm-hop.pt's student: 6 of 8 fell
+    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm-hop-block.pt"))
+    env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
+    out = ev.run_flat(agent, "student", ckpt, env_cfg, 8, 0)
+    assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.75
