@@ -421,7 +421,7 @@ def test_shipped_hop_student_climbs_the_table_ii_flights(name):
 
 
 def test_shipped_hop_block_student_keeps_its_feet_on_flat_ground():
-    # README "The student group as one block": the student of dynawm-hop-block.pt tracks the training
+    # README "The momentum target and the student group": the student of dynawm-hop-block.pt tracks the training
     # commands on flat ground for 20 s without a fall (8 robots, noise off); dynawm-hop.pt's student: 6 of 8 fell
     cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm-hop-block.pt"))
     env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
