@@ -580,7 +580,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
         det.update(x, done, info["time_outs"], np.abs(env.base_pos[:, 1] - y0) > half_lane)
         if on_step is not None:
             on_step(env)
-    return {"lane": np.arange(n) % len(lanes), "outcome": det.outcome.copy(),
+    return {"lane": env.terrain_type.copy(), "outcome": det.outcome.copy(),
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
 
@@ -602,7 +602,7 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     env = make_env(c, n, seed, ckpt)
     act = make_actor(agent, choose_policy(agent, "teacher"))
     rw = env.cfg["rewards"]
-    lane = np.arange(n) % len(lanes)                     # robots alternate lanes, then mixes
+    lane = env.terrain_type.copy()                       # robots alternate lanes (i % lanes), then mixes
     mix = np.asarray(mixes, dtype=float)[(np.arange(n) // len(lanes)) % len(mixes)]
     riser = np.asarray(risers, dtype=float)[lane]
     first_riser = np.broadcast_to(env.stairs_start_x, (n,))

@@ -408,13 +408,18 @@ def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
     assert row["hop_mix"] == 0.0 and row["robots"] == 2 and row["reached_top"] == 1.0
 
 
+def shipped_one_thread(name):
+    """(agent, ckpt, its env config on one MuJoCo thread) of a shipped checkpoint."""
+    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", name))
+    return agent, ckpt, {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
+
+
 @pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
 def test_shipped_hop_student_climbs_the_table_ii_flights(name):
     # README "Longer on the lanes": the deployed students of the hop policies (blind: encoder on 5 steps of
     # proprioception) climb 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
     # dynawm.pt's student reaches no 12 cm flight (README "Stairs")
-    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", name))
-    env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
+    agent, ckpt, env_cfg = shipped_one_thread(name)
     lanes = [ev._lane(0.32, 0.12, 10), ev._lane(0.32, 0.16, 10)]
     out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
     assert list(out["outcome"]) == [ev.OUTCOME_SUCCESS] * 4, out["outcome"]
@@ -423,7 +428,6 @@ def test_shipped_hop_student_climbs_the_table_ii_flights(name):
 def test_shipped_hop_block_student_keeps_its_feet_on_flat_ground():
     # README "The momentum target and the student group": the student of dynawm-hop-block.pt tracks the training
     # commands on flat ground for 20 s without a fall (8 robots, noise off); dynawm-hop.pt's student: 6 of 8 fell
-    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm-hop-block.pt"))
-    env_cfg = {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
+    agent, ckpt, env_cfg = shipped_one_thread("dynawm-hop-block.pt")
     out = ev.run_flat(agent, "student", ckpt, env_cfg, 8, 0)
     assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.75
