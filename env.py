@@ -195,6 +195,22 @@ def default_env_config() -> dict:
     return load_config(None)["env"]
 
 
+def flat_world(cfg: dict) -> dict:
+    """The terrain config, with flat mode's border widened so that no robot drives off the ground in one episode.
+
+    Flat mode is one tile with `border` around it. A robot told to drive straight covers up to
+    max|v_x| * episode_length_s (16 m for Table IV's 0.8 m/s over 20 s), and at the map's edge it falls
+    into the void: with the 5 m border, robots with a forward-only command (the stairs recipe's
+    0.3-0.6 m/s, heading 0) left the 9 m half-map after 16-20 s and were counted as falls (README
+    "Choices"). 1.5x the command covers a robot that overshoots it. The other modes keep their border.
+    """
+    t = cfg["terrain"]
+    if t["mode"] != "flat":
+        return t
+    reach = 1.5 * max(abs(v) for v in cfg["commands"]["lin_vel_x"]) * cfg["episode_length_s"] + cfg["init"]["xy_offset"]
+    return {**t, "border": max(t["border"], float(np.ceil(reach - t["tile_size"] / 2)))}   # whole m: exact at 0.5 m spacing
+
+
 # ----------------------------------------------------------------------------------------------
 # Terrain: one height field, a grid of tiles (rows = difficulty levels, columns = types).
 # ----------------------------------------------------------------------------------------------
@@ -492,7 +508,7 @@ class WheelLeggedEnv:
         self.history_len = cfg["observation"]["history_len"]
 
         # -- model: robot.xml + the terrain height field -----------------------------------------
-        self.terrain = Terrain(cfg["terrain"], self.rng)
+        self.terrain = Terrain(flat_world(cfg), self.rng)
         spec = mujoco.MjSpec.from_file(ROBOT_XML)
         if sim["wheel_shape"] == "sphere":
             for side in "LR":

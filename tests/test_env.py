@@ -521,6 +521,28 @@ def test_stairs_heightfield_geometry_collides_with_the_height_map():
         make_env(1, overrides=("env.terrain.mode=stairs", "env.terrain.stairs.geometry=mesh"), lanes=[LANE])
 
 
+def test_flat_ground_reaches_as_far_as_one_episode_can_drive():
+    """Forward-only commands of 0.3-0.6 m/s over 20 s: 1.5 * 0.6 * 20 + 0.5 = 18.5 m from the tile's origin, where
+    the 5 m border ended 9 m out (robots drove off it and counted as falls). Border ceil(18.5 - 4) = 15 m."""
+    e = make_env(2, overrides=(*FLAT, "env.commands.lin_vel_x=[0.3,0.6]", "env.episode_length_s=20.0",
+                               "env.randomization.enabled=false"))
+    T = e.terrain
+    assert T.heights.shape == (int((8 + 2 * 15) / 0.5) + 1,) * 2
+    ox, oy = T.origins[0, 0, :2]
+    assert ox - T.x0 == pytest.approx(19.0) and T.x0 + (T.heights.shape[0] - 1) * T.hs - ox == pytest.approx(19.0)
+    # a robot 18 m out, where the old map had ended, stands as one at the origin does
+    e.reset()
+    e._qpos[:, :2] = [[ox + 18.0, oy], [ox, oy]]
+    e.batch.forward()
+    for _ in range(10):
+        _, _, done, _ = e.step(np.zeros((2, 8), np.float32))
+        assert not done.any()
+    assert e.base_pos[0, 2] == pytest.approx(e.base_pos[1, 2], abs=1e-3)
+    # the default config: 1.5 * 0.8 * 20 + 0.5 = 24.5 m, border 21 m; other modes keep config's border
+    assert E.flat_world(E.load_config(None, FLAT)["env"])["border"] == 21.0
+    assert E.flat_world(E.load_config(None)["env"])["border"] == 5.0
+
+
 def test_curriculum_stairs_tiles_collide_as_boxes_with_vertical_risers():
     e = make_env(1, overrides=("env.terrain.stairs_geometry=boxes",))
     T, m = e.terrain, e.model
