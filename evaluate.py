@@ -593,7 +593,8 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     execute the training's action mix (1 - β_mix)·a + β_mix·a_ref there instead (dynawm.DynaWM.collect), one
     group of agents_per_lane robots per (β_mix, riser): how much of the reference the policy still needs.
     Per robot, over its first episode: lane, β_mix, the highest tread reached with both wheels on it
-    (0..num_steps), whether it fell, and on the step before the fall its projected gravity along the base x
+    (0..num_steps), whether it fell (before its base came within 0.5 m of the top landing's end, where its
+    trial ends), and on the step before the fall its projected gravity along the base x
     (> 0: pitched nose-down) and its speed up the stairs (world x, m/s, an exponential mean over the last
     ~0.5 s, so that the tip itself weighs little)."""
     lanes = [_lane(tread, h, num_steps) for h in risers]
@@ -620,6 +621,9 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         fall_gx, fall_vx = np.where(falls, gx, fall_gx), np.where(falls, vx, fall_vx)
         fell |= falls
         alive &= ~done
+        # past the top landing's end the trial is over: a robot driving on would drop off its edge (at 1.5-2.7x
+        # the command, hopping robots got there within the 14 s), and that drop is not a fall on the stairs
+        alive &= env.base_pos[:, 0] < env.stairs_end_x - 0.5
         # a tread k is reached when both wheels' bottoms stand at k risers (+-2 cm) past its riser
         h = env.wheel_pos_w[:, :, 2] - env.wheel_radius
         k = np.clip(np.round(h / riser[:, None]).min(1), 0, num_steps).astype(np.int64)

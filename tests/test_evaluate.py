@@ -408,6 +408,14 @@ def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
     assert row["hop_mix"] == 0.0 and row["robots"] == 2 and row["reached_top"] == 1.0
 
 
+def test_reference_hop_ends_a_trial_at_the_landing_s_end_not_in_a_fall():
+    # the shipped hop teacher alone climbs 8 cm and drives on; with a 0.5 m top landing (end at x = 2 + 6 * 0.32
+    # + 0.5 = 4.42 m) it reaches the end within the 14 s, and the 48 cm drop off the edge used to count as a fall
+    agent, ckpt, c = shipped_one_thread("dynawm-hop.pt")
+    res = ev.run_reference_hop(agent, ckpt, c, [0.08], 2, 0, overrides=["env.terrain.stairs.landing=0.5"], mixes=(0.0,))
+    assert list(res["treads"]) == [6, 6] and not res["fell"].any()
+
+
 def shipped_one_thread(name):
     """(agent, ckpt, its env config on one MuJoCo thread) of a shipped checkpoint."""
     cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", name))
