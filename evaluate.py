@@ -521,8 +521,14 @@ def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: floa
 
 
 def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict):
-    """Build the env and check that it is the one the checkpoint was trained for."""
+    """Build the env and check that it is the one the checkpoint was trained for.
+
+    The stall termination is switched off: it is a training aid of the stairs-practice stages (not in the paper),
+    and a test that kept it would end a robot that stops for termination.stall_time_s as a fall, where the
+    protocol calls it stalled at the time limit and gives it the whole time to climb (README "Correction").
+    """
     import env as envmod
+    cfg_env = {**cfg_env, "termination": {**cfg_env["termination"], "stall_time_s": 0.0}}
     try:
         env = envmod.WheelLeggedEnv(cfg_env, num_envs, seed=seed)
     except envmod.ConfigError as e:

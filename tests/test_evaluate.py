@@ -416,6 +416,19 @@ def test_reference_hop_ends_a_trial_at_the_landing_s_end_not_in_a_fall():
     assert list(res["treads"]) == [6, 6] and not res["fell"].any()
 
 
+def test_evaluation_envs_have_no_stall_termination():
+    # dynawm-hop.pt trained with stall_time_s 3 (a practice-stage aid); in a test a robot whose stall timer has run
+    # past it must not end its episode as a fall (README "Correction")
+    agent, ckpt, c = shipped_one_thread("dynawm-hop.pt")
+    assert c["termination"]["stall_time_s"] == 3.0
+    env = ev.make_env(ev.scene_env_cfg(c, [ev._lane(0.32, 0.12, 6)], 0.5, 5.0), 2, 0, ckpt)
+    assert env.cfg["termination"]["stall_time_s"] == 0.0
+    obs = env.reset()
+    env.stall_timer[:] = 10.0
+    _, _, done, _ = env.step(ev.make_actor(agent, "student")(obs))
+    assert not done.any()
+
+
 def shipped_one_thread(name):
     """(agent, ckpt, its env config on one MuJoCo thread) of a shipped checkpoint."""
     cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", name))
