@@ -446,9 +446,11 @@ def test_shipped_hop_student_climbs_the_table_ii_flights(name):
     assert list(out["outcome"]) == [ev.OUTCOME_SUCCESS] * 4, out["outcome"]
 
 
-def test_shipped_hop_block_student_keeps_its_feet_on_flat_ground():
-    # README "The momentum target and the student group": the student of dynawm-hop-block.pt tracks the training
-    # commands on flat ground for 20 s without a fall (8 robots, noise off); dynawm-hop.pt's student: 6 of 8 fell
-    agent, ckpt, env_cfg = shipped_one_thread("dynawm-hop-block.pt")
+@pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
+def test_shipped_hop_students_keep_their_feet_on_flat_ground(name):
+    # README "Correction": under their training commands (forward, heading 0) the students of both hop policies
+    # drive 20 s on flat ground without a fall (8 robots, noise off); while the flat map ended 9 m out, 6 of
+    # dynawm-hop.pt's 8 robots drove off its edge and counted as falls
+    agent, ckpt, env_cfg = shipped_one_thread(name)
     out = ev.run_flat(agent, "student", ckpt, env_cfg, 8, 0)
     assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.75
