@@ -813,14 +813,18 @@ def grid_risers(results: dict) -> list:
 
 def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
                         noise: bool = False, randomize: bool = False, overrides=(), max_time_s=None, log=print,
-                        risers=None, probe_only: bool = False):
+                        risers=None, probe_only: bool = False, flat_only: bool = False):
     """Run the whole protocol on one checkpoint. Returns (results dict, probe samples per run).
 
     `max_time_s` caps every episode (--quick: a smoke test of the pipeline, not the paper's protocol).
     `risers` (m) replaces Table II's risers, e.g. lower ones for a policy still on the curriculum.
     `probe_only` runs only the representation probe (Table I, PCA): the results then hold no
-    "success", "table5" or "flat" entries.
+    "success", "table5" or "flat" entries. `flat_only` runs only the flat-ground tracking test: the
+    results hold "flat" and no "success", "table5" or "representation", and no probe samples come back.
+    Each section draws its own seeds, so a section run alone gives the numbers of the full protocol.
     """
+    if probe_only and flat_only:
+        raise ValueError("probe_only and flat_only exclude each other")
     risers = [float(h) for h in (PROTOCOL["risers_m"] if risers is None else risers)]
     cfg, agent, ckpt = load_agent(path)
     policy = choose_policy(agent, policy)
@@ -836,6 +840,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         if not probe_only:
             flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw))
             log(f"run {r + 1}/{runs}: flat-ground tracking done ({time.time() - t_start:.0f} s)")
+        if not (probe_only or flat_only):
             grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s,
                                         **kw))
             log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
@@ -843,11 +848,11 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
                 t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents,
                                                 sc["command_vx_m_s"], s + 1, friction=sc["friction"], **kw))
             log(f"run {r + 1}/{runs}: Table V scenes done ({time.time() - t_start:.0f} s)")
-        probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw))
-        log(f"run {r + 1}/{runs}: representation probe done, {len(probe_runs[-1]['height'])} samples "
-            f"({time.time() - t_start:.0f} s)")
+        if not flat_only:
+            probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw))
+            log(f"run {r + 1}/{runs}: representation probe done, {len(probe_runs[-1]['height'])} samples "
+                f"({time.time() - t_start:.0f} s)")
 
-    rep_runs = [representation_metrics(p) for p in probe_runs]
     results = {
         "format_version": RESULTS_FORMAT,
         "checkpoint": os.path.abspath(path),
@@ -860,14 +865,18 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         "robot": robot_signature(ckpt),
         "protocol": {**copy.deepcopy(PROTOCOL), "risers_m": risers, "runs": runs, "agents_per_lane": agents, "seed": seed,
                      "noise": noise, "randomization": randomize, "overrides": list(overrides),
-                     "max_time_s": max_time_s, "probe_only": probe_only,
-                     "probe_robots_per_run": int(probe_runs[0]["num_robots"]),
+                     "max_time_s": max_time_s, "probe_only": probe_only, "flat_only": flat_only,
                      "policy_dt_s": cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"],
                      "training_friction_range": cfg_env["randomization"]["friction"],
                      "stairs_scene": {k: v for k, v in stairs_scene().items() if k != "lanes"}},
-        "representation": {**aggregate_representation(rep_runs), "per_run": rep_runs},
     }
-    if not probe_only:
+    if probe_runs:
+        rep_runs = [representation_metrics(p) for p in probe_runs]
+        results["protocol"]["probe_robots_per_run"] = int(probe_runs[0]["num_robots"])
+        results["representation"] = {**aggregate_representation(rep_runs), "per_run": rep_runs}
+    if flat_runs:
+        results["flat"] = {k: mean_std([run[k] for run in flat_runs]) for k in flat_runs[0]}
+    if grid_runs:
         grid = []
         for i, ln in enumerate(lanes):
             cell = stairs_cell(grid_runs, lambda run, i=i: run["lane"] == i)
@@ -878,8 +887,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         for name, sc in PROTOCOL["table5"].items():
             table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["lane"].size, bool)),
                             "lane": sc["lane"], "command_vx_m_s": sc["command_vx_m_s"], "friction": sc["friction"]}
-        results.update({"success": {"grid": grid, "by_riser": by_riser}, "table5": table5,
-                        "flat": {k: mean_std([run[k] for run in flat_runs]) for k in flat_runs[0]}})
+        results.update({"success": {"grid": grid, "by_riser": by_riser}, "table5": table5})
     results["wall_time_s"] = round(time.time() - t_start, 1)
     return results, probe_runs
 
@@ -959,7 +967,7 @@ def _paper_row(paper: dict, *keys):
 
 
 def _with_stairs(results_list: list) -> list:
-    """The results that hold the stairs grid, Table V and flat ground (all but --probe-only ones)."""
+    """The results that hold the stairs grid and Table V (neither --probe-only nor --flat-only ones)."""
     return [r for r in results_list if "success" in r]
 
 
@@ -974,7 +982,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                    f"`{r['checkpoint']}`; {pr['runs']} run{'s' if pr['runs'] != 1 else ''} x {pr['agents_per_lane']} agents"
                    + ("; **quick mode: episodes capped at %.0f s, not the paper protocol**" % pr["max_time_s"]
                       if pr.get("max_time_s") else "")
-                   + ("; representation probe only (--probe-only)" if pr.get("probe_only") else ""))
+                   + ("; representation probe only (--probe-only)" if pr.get("probe_only") else "")
+                   + ("; flat-ground test only (--flat-only)" if pr.get("flat_only") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
             "(paper_results.json); protocol in README.md, \"Evaluation\".", ""]
 
@@ -984,7 +993,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     for target, tname in (("height", "Height"), ("friction", "Friction")):
         for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
             for r in results_list:
-                rep = r["representation"]
+                rep = r.get("representation", {})     # none in --flat-only results
                 if enc not in rep:
                     continue
                 cca_ = _fmt(rep.get("cca", {}).get("first"), 2) if enc == "student" else "–"
@@ -1002,7 +1011,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             "| Encoder | Effective rank ↑ | CCA first | CCA mean over components ↑ | Top-5 singular values (share of total) | Samples per run |",
             "|---|---|---|---|---|---|"]
     for r in results_list:
-        rep = r["representation"]
+        rep = r.get("representation", {})
         for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
             if enc not in rep:
                 continue
@@ -1015,7 +1024,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
 
     full = _with_stairs(results_list)
     if not full:
-        out.append("")
+        out += _flat_table(results_list) + [""]
         return "\n".join(out)
     risers = _common_risers(full)
     paper_risers = [h / 100 for h in paper.get("table2", {}).get("risers_cm", [])]
@@ -1033,14 +1042,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             out.append(f"| {r['method_label']} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
                        + " | ".join(refs) + " |")
 
-    out += ["", "## Flat-ground tracking (training commands, one 20 s episode per robot)", "",
-            "| Method | v_x tracking (fraction of max) ↑ | ω_z tracking (fraction of max) ↑ | Fell (%) ↓ |",
-            "|---|---|---|---|"]
-    for r in full:
-        f = r.get("flat")
-        if f:
-            out.append(f"| {r['method_label']} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
-                       f"{_fmt(f['fell'], 1)} |")
+    out += _flat_table(results_list)
 
     out += ["", "## Table V style scenes (simulated; the paper's were on the real robot, 5 trials)", "",
             "| Scene | Method | Riser (cm) | Friction | Command (m/s) | Success (%) | E_smooth ↓ | E_acc ↓ | E_engy ↓ "
@@ -1069,6 +1071,21 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                        f"{_fmt(c['e_acc'], 2)} | {_fmt(c['e_engy'], 1)} |")
     out.append("")
     return "\n".join(out)
+
+
+def _flat_table(results_list: list) -> list:
+    """Lines of the flat-ground tracking table, one row per result that holds a flat-ground test."""
+    rows = [r for r in results_list if "flat" in r]
+    if not rows:
+        return []
+    out = ["", "## Flat-ground tracking (training commands, one 20 s episode per robot)", "",
+           "| Method | v_x tracking (fraction of max) ↑ | ω_z tracking (fraction of max) ↑ | Fell (%) ↓ |",
+           "|---|---|---|---|"]
+    for r in rows:
+        f = r["flat"]
+        out.append(f"| {r['method_label']} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
+                   f"{_fmt(f['fell'], 1)} |")
+    return out
 
 
 def _plt():
@@ -1180,7 +1197,7 @@ def plot_spectrum(results_list: list, path: str) -> None:
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for r in results_list:
         for enc, style in (("teacher", "--"), ("student", "-")):
-            sv = r["representation"].get(enc, {}).get("singular_values_mean")
+            sv = r.get("representation", {}).get(enc, {}).get("singular_values_mean")
             if sv and sum(sv) > 0:
                 sv = np.asarray(sv)
                 ax.semilogy(np.arange(1, sv.size + 1), sv / sv.sum(), style, marker=".",
@@ -1210,13 +1227,17 @@ def save_latents(path: str, probe_runs: list) -> None:
 
 def _plot_figures(out_dir: str, results_list: list) -> list:
     """The success, motion and spectrum figures into out_dir (success and motion only from results
-    with a stairs grid, i.e. not --probe-only); returns the file names."""
+    with a stairs grid, the spectrum only from those with a probe); returns the file names."""
+    files = []
     full = _with_stairs(results_list)
     if full:
         plot_success(full, os.path.join(out_dir, "success_vs_riser.png"))
         plot_motion(full, os.path.join(out_dir, "motion_vs_riser.png"))
-    plot_spectrum(results_list, os.path.join(out_dir, "singular_spectrum.png"))
-    return (["success_vs_riser.png", "motion_vs_riser.png"] if full else []) + ["singular_spectrum.png"]
+        files += ["success_vs_riser.png", "motion_vs_riser.png"]
+    if any("representation" in r for r in results_list):
+        plot_spectrum(results_list, os.path.join(out_dir, "singular_spectrum.png"))
+        files.append("singular_spectrum.png")
+    return files
 
 
 def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: bool) -> list:
@@ -1228,7 +1249,7 @@ def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: b
         f.write(tables_markdown([results], paper))
     files = ["results.json", "tables.md"] + _plot_figures(out_dir, [results])
     for enc in ("teacher", "student"):
-        if probe_runs[0][enc] is not None:
+        if probe_runs and probe_runs[0][enc] is not None:
             name = f"pca_{enc}.png"
             plot_pca(probe_runs[0], enc, os.path.join(out_dir, name),
                      f"{'Teacher' if enc == 'teacher' else 'Student'} encoder, {results['method_label']} (run 1)")
@@ -1544,7 +1565,8 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
     if path.endswith(".json"):
         return _read_results(path)
     res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
-                                      a.max_time_s, log, risers=a.risers, probe_only=a.probe_only)
+                                      a.max_time_s, log, risers=a.risers, probe_only=a.probe_only,
+                                      flat_only=a.flat_only)
     files = write_outputs(out_dir, res, probes, a.save_latents)
     log(f"wrote {out_dir}/: " + ", ".join(files))
     return res
@@ -1629,6 +1651,9 @@ def main(argv=None) -> int:
                    help="Table II risers in metres instead of the paper's 0.12,0.16,0.18,0.20 (e.g. lower ones)")
     p.add_argument("--probe-only", action="store_true",
                    help="only the representation probe (Table I, PCA figure); minutes at the paper's 5 x 150")
+    p.add_argument("--flat-only", action="store_true",
+                   help="only the flat-ground tracking test (v_x and omega_z tracking of max, falls); the same "
+                        "numbers as the full evaluation's flat-ground section")
     p.add_argument("--noise", action="store_true", help="observation noise on (default off)")
     p.add_argument("--randomize", action="store_true", help="domain randomization on (default off)")
     p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
@@ -1648,15 +1673,21 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.runs is not None and a.runs < 1 or a.agents is not None and a.agents < 1:
         p.error("--runs and --agents must be >= 1")
-    if a.probe_only and a.risers:
-        p.error("--risers sets Table II's stairs grid, which --probe-only does not run")
+    for flag, given in (("--probe-only", a.probe_only), ("--flat-only", a.flat_only)):
+        if given and a.risers:
+            p.error(f"--risers sets Table II's stairs grid, which {flag} does not run")
+    if a.probe_only and a.flat_only:
+        p.error("--probe-only and --flat-only exclude each other")
+    if a.flat_only and a.save_latents:
+        p.error("--save-latents stores the probe's latents, which --flat-only does not run")
     a.max_time_s = 4.0 if a.quick else None
     a.runs = a.runs or (1 if a.quick else 5)
     if a.hop_mix is not None and not a.reference_hop:
         p.error("--hop-mix goes with --reference-hop")
     a.hop_mix = a.hop_mix or [1.0]
-    if a.reference_hop and (a.policy == "student" or a.probe_only or a.compare):
-        p.error("--reference-hop plays over the teacher alone; it takes no --policy student, --probe-only or --compare")
+    if a.reference_hop and (a.policy == "student" or a.probe_only or a.flat_only or a.compare):
+        p.error("--reference-hop plays over the teacher alone; it takes no --policy student, --probe-only, "
+                "--flat-only or --compare")
     a.agents_given = a.agents
     a.agents = a.agents or (2 if a.quick else 150)
     if a.video:

@@ -127,6 +127,32 @@ def test_probe_only_gives_the_full_runs_table1_and_mixes_in_compare(trained_ckpt
     assert len(rows) == 1 and rows[0].startswith("| Ours [1: ")  # Table II: the full result only
 
 
+def test_flat_only_gives_the_full_runs_flat_section_and_mixes_in_compare(trained_ckpt, quick_out, tmp_path):
+    out = tmp_path / "flat"
+    r = _run(["evaluate.py", trained_ckpt, "--quick", "--flat-only", "--out", str(out)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert set(os.listdir(out)) == {"results.json", "tables.md"}     # no probe: no PCA, no spectrum
+    res = json.loads((out / "results.json").read_text())
+    assert not {"success", "table5", "representation"} & set(res) and res["protocol"]["flat_only"]
+    full = json.loads((quick_out / "results.json").read_text())
+    # the flat-ground test draws its own seed, so run alone it gives the full evaluation's numbers
+    assert res["flat"] == full["flat"]
+    md = (out / "tables.md").read_text()
+    assert "## Flat-ground tracking" in md and "## Table II" not in md and "| Height |" not in md
+    assert f"| Ours | {full['flat']['tracking_lin_vel']['mean']:.3f} |" in md
+
+    r = _run(["evaluate.py", "--compare", str(out / "results.json"), str(quick_out / "results.json"),
+              "--out", str(tmp_path / "cmp")])
+    assert r.returncode == 0, r.stderr
+    md = (tmp_path / "cmp" / "tables.md").read_text()
+    assert md.count("| Height | Tea. (Ours [") == 1                  # Table I: the full result only
+    flat_rows = md.split("## Flat-ground tracking")[1].split("##")[0]
+    assert flat_rows.count("| Ours [") == 2                           # flat ground: both
+
+    for extra, msg in ((["--probe-only"], "exclude each other"), (["--risers", "0.04"], "--flat-only does not run"),
+                       (["--save-latents"], "--flat-only does not run")):
+        r = _run(["evaluate.py", trained_ckpt, "--quick", "--flat-only", *extra, "--out", str(tmp_path / "o")])
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (extra, r.stderr)
 def _rollout_histories(ckpt_path, steps=40):
     cfg, agent, ckpt = dynawm.load_checkpoint(ckpt_path)
     c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
