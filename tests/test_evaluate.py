@@ -479,4 +479,6 @@ def test_shipped_hop_students_keep_their_feet_on_flat_ground(name):
     # dynawm-hop.pt's 8 robots drove off its edge and counted as falls
     agent, ckpt, env_cfg = shipped_one_thread(name)
     out = ev.run_flat(agent, "student", ckpt, env_cfg, 8, 0)
-    assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.75
+    # and they drive: standing still under v_x 0.3-0.6 m/s tracks at exp(-8.3 v^2), 0.05-0.47 of max. dynawm-hop.pt's
+    # 0.748 here on an AMD EPYC host was above 0.75 on an Intel one (MuJoCo's floating point differs between CPUs)
+    assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.7
