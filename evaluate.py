@@ -987,44 +987,13 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
             "(paper_results.json); protocol in README.md, \"Evaluation\".", ""]
 
-    out += ["## Table I: representations (PCA analysis)", "",
-            "| Target | Encoder | PC-Corr. ↑ | Linear Prob. ↑ | CCA ↑ | Paper PC-Corr. | Paper Linear Prob. | Paper CCA |",
-            "|---|---|---|---|---|---|---|---|"]
-    for target, tname in (("height", "Height"), ("friction", "Friction")):
-        for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
-            for r in results_list:
-                rep = r.get("representation", {})     # none in --flat-only results
-                if enc not in rep:
-                    continue
-                cca_ = _fmt(rep.get("cca", {}).get("first"), 2) if enc == "student" else "–"
-                pk = r.get("paper_key")
-                ref = _paper_row(paper, "table1", target, enc, pk) if pk else None
-                ref = ref or {}
-                out.append(f"| {tname} | {ename} ({r['method_label']}) | {_fmt(rep[enc][target]['pc_corr'], 2)} | "
-                           f"{_fmt(rep[enc][target]['linear_probe'], 2)} | {cca_} | "
-                           f"{_fmt_paper(ref.get('pc_corr'), 2)} | {_fmt_paper(ref.get('linear_probe'), 2)} | "
-                           f"{_fmt_paper(ref.get('cca'), 2)} |")
-    out += ["", "CCA: first canonical correlation between student and teacher latents (the paper's "
-            "\"maximum correlation\"); it does not depend on the target, so both blocks show the same value.", ""]
-
-    out += ["## Dimensional-collapse diagnostics (not in the paper)", "",
-            "| Encoder | Effective rank ↑ | CCA first | CCA mean over components ↑ | Top-5 singular values (share of total) | Samples per run |",
-            "|---|---|---|---|---|---|"]
-    for r in results_list:
-        rep = r.get("representation", {})
-        for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
-            if enc not in rep:
-                continue
-            sv = rep[enc]["singular_values_mean"]
-            share = ", ".join(f"{v / sum(sv):.2f}" for v in sv[:5]) if sv and sum(sv) > 0 else "–"
-            c = rep.get("cca", {}) if enc == "student" else {}
-            out.append(f"| {ename} ({r['method_label']}) | {_fmt(rep[enc]['effective_rank'], 2)} | "
-                       f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
-                       f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
+    probed = [r for r in results_list if "representation" in r]     # none in --flat-only results
+    if probed:
+        out += _representation_tables(probed, paper)
 
     full = _with_stairs(results_list)
     if not full:
-        out += _flat_table(results_list) + [""]
+        out += _flat_table(results_list) + [""]   # a --flat-only result holds nothing else
         return "\n".join(out)
     risers = _common_risers(full)
     paper_risers = [h / 100 for h in paper.get("table2", {}).get("risers_cm", [])]
@@ -1042,7 +1011,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             out.append(f"| {r['method_label']} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
                        + " | ".join(refs) + " |")
 
-    out += _flat_table(results_list)
+    flat = _flat_table(results_list)
+    out += [""] + flat if flat else []
 
     out += ["", "## Table V style scenes (simulated; the paper's were on the real robot, 5 trials)", "",
             "| Scene | Method | Riser (cm) | Friction | Command (m/s) | Success (%) | E_smooth ↓ | E_acc ↓ | E_engy ↓ "
@@ -1073,12 +1043,51 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     return "\n".join(out)
 
 
+def _representation_tables(probed: list, paper: dict) -> list:
+    """Lines of Table I and the dimensional-collapse diagnostics, one row per result and encoder."""
+    out = ["## Table I: representations (PCA analysis)", "",
+            "| Target | Encoder | PC-Corr. ↑ | Linear Prob. ↑ | CCA ↑ | Paper PC-Corr. | Paper Linear Prob. | Paper CCA |",
+            "|---|---|---|---|---|---|---|---|"]
+    for target, tname in (("height", "Height"), ("friction", "Friction")):
+        for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
+            for r in probed:
+                rep = r["representation"]
+                if enc not in rep:
+                    continue
+                cca_ = _fmt(rep.get("cca", {}).get("first"), 2) if enc == "student" else "–"
+                pk = r.get("paper_key")
+                ref = _paper_row(paper, "table1", target, enc, pk) if pk else None
+                ref = ref or {}
+                out.append(f"| {tname} | {ename} ({r['method_label']}) | {_fmt(rep[enc][target]['pc_corr'], 2)} | "
+                           f"{_fmt(rep[enc][target]['linear_probe'], 2)} | {cca_} | "
+                           f"{_fmt_paper(ref.get('pc_corr'), 2)} | {_fmt_paper(ref.get('linear_probe'), 2)} | "
+                           f"{_fmt_paper(ref.get('cca'), 2)} |")
+    out += ["", "CCA: first canonical correlation between student and teacher latents (the paper's "
+            "\"maximum correlation\"); it does not depend on the target, so both blocks show the same value.", ""]
+
+    out += ["## Dimensional-collapse diagnostics (not in the paper)", "",
+            "| Encoder | Effective rank ↑ | CCA first | CCA mean over components ↑ | Top-5 singular values (share of total) | Samples per run |",
+            "|---|---|---|---|---|---|"]
+    for r in probed:
+        rep = r["representation"]
+        for enc, ename in (("teacher", "Tea."), ("student", "Stu.")):
+            if enc not in rep:
+                continue
+            sv = rep[enc]["singular_values_mean"]
+            share = ", ".join(f"{v / sum(sv):.2f}" for v in sv[:5]) if sv and sum(sv) > 0 else "–"
+            c = rep.get("cca", {}) if enc == "student" else {}
+            out.append(f"| {ename} ({r['method_label']}) | {_fmt(rep[enc]['effective_rank'], 2)} | "
+                       f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
+                       f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
+    return out
+
+
 def _flat_table(results_list: list) -> list:
     """Lines of the flat-ground tracking table, one row per result that holds a flat-ground test."""
     rows = [r for r in results_list if "flat" in r]
     if not rows:
         return []
-    out = ["", "## Flat-ground tracking (training commands, one 20 s episode per robot)", "",
+    out = ["## Flat-ground tracking (training commands, one 20 s episode per robot)", "",
            "| Method | v_x tracking (fraction of max) ↑ | ω_z tracking (fraction of max) ↑ | Fell (%) ↓ |",
            "|---|---|---|---|"]
     for r in rows:
