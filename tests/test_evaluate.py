@@ -153,6 +153,8 @@ def test_flat_only_gives_the_full_runs_flat_section_and_mixes_in_compare(trained
                        (["--save-latents"], "--flat-only does not run")):
         r = _run(["evaluate.py", trained_ckpt, "--quick", "--flat-only", *extra, "--out", str(tmp_path / "o")])
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (extra, r.stderr)
+
+
 def _rollout_histories(ckpt_path, steps=40):
     cfg, agent, ckpt = dynawm.load_checkpoint(ckpt_path)
     c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
