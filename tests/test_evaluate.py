@@ -372,7 +372,8 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
-SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "dynawm-hop-block.pt": 2900}  # README "Results"; the others 600
+# README "Results"; the others 600
+SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "dynawm-hop-block.pt": 2900, "cts-hop.pt": 3100}
 
 
 @pytest.mark.parametrize("name", SHIPPED)
