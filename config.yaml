@@ -62,6 +62,12 @@ env:
       landing: 3.0            # m of flat top landing after the last step
       lanes:
         - {tread: 0.32, riser: 0.12, num_steps: 10, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0}
+      # not in the paper (training lanes of the stairs schedule; evaluate.py resets them to these defaults):
+      lane_lin_vel_x: null    # m/s [lo, hi] commanded on the lanes; null = env.commands.lin_vel_x
+      lane_heading: null      # rad [lo, hi] commanded on the lanes; null = env.commands.heading
+      flat_field_columns: 0   # extra columns (robot i on column i % (lanes + this)) spawned on a flat square
+                              # beside the lanes, at a random yaw, under env.commands: flat driving kept alongside
+      flat_field_size: 20.0   # m, side of that square
   observation:
     history_len: 5            # H: student input o_{t:t-H} (CTS re-implementations 5, TRON1 10)
     scales: {ang_vel: 0.25, joint_vel: 0.05, lin_vel: 2.0, lin_vel_cmd: 2.0, ang_vel_cmd: 0.25, contact_force: 0.01}
@@ -186,7 +192,9 @@ policy:
 
 runner:
   num_envs: 1024              # robots; the paper trains 4000 on a GPU (profile `paper`)
-  iterations: 1500            # total iterations (--iterations); --resume continues up to this number
+  schedule: stairs            # --schedule NAME: the stage list schedules.NAME below (null: one stage to iterations)
+  iterations: null            # total iterations (--iterations); null = the schedule's last `until`. A number ends
+                              # the schedule there or runs its last stage on; --resume continues up to it
   max_wall_min: null          # min of training wall time, summed over resumes (--max-minutes); when reached the
                               # run saves last.pt and final.pt and stops, as at runner.iterations. null = no limit
   seed: 0                     # torch + env seed (--seed)
@@ -197,9 +205,6 @@ runner:
   pc_corr_interval: 25        # iterations between student/teacher PC-correlation logs (needs evaluate.py)
   pc_corr_samples: 4096       # rollout samples used for the PC-correlation
   profiles:                   # --profile NAME applies NAME's overrides before --set
-    flat:                     # flat ground only, 512 robots: balance and velocity tracking (README "Flat ground")
-      - env.terrain.mode=flat
-      - runner.num_envs=512
     paper:                    # the paper's setting (§IV): 4000 envs, 3000 teachers / 1000 students, CTS sizes
       - runner.num_envs=4000
       - algorithm.student_every=4
@@ -213,3 +218,56 @@ runner:
       - policy.activation=elu
       - algorithm.num_epochs=5
       - algorithm.student_epochs=5
+
+# Training schedules (train.py --schedule NAME; runner.schedule is the default). A stage runs the iterations
+# (previous until, until]; at its start its `set` overrides (--set syntax, cumulative over the stages, the run's own
+# --set on top) apply, and the env is rebuilt from the new config: new_env true resets every robot (a terrain
+# change), false carries the robots over. Networks, optimizers, normalizers and the iteration count go on.
+# Only the first stage may set runner.*, policy.*, env.observation.* or the method keys.
+schedules:
+  paper:                      # the paper's setup alone (§IV-A curriculum, Table III rewards, no stair aids)
+    - {name: curriculum, until: 1500, new_env: false, set: []}
+  flat:                       # flat ground only, 512 robots: balance and velocity tracking (README "Results")
+    - {name: flat, until: 700, new_env: false, set: [env.terrain.mode=flat, runner.num_envs=512]}
+  stairs:                     # the default: a policy that climbs Table II's box stairs and drives on flat ground.
+                              # Stages after `walk` are not in the paper (README "Where we depart from the paper")
+    - name: walk              # the paper's curriculum on the height-field grid: gait, balance, command tracking
+      until: 400
+      new_env: false
+      set: []
+    - name: ride              # box-stair lanes beside a flat field; on the lanes the robot executes the reference
+      until: 700              # hop (action mix β_mix = 1, algorithm.hop_mix), paid for the metres it climbs
+      new_env: true
+      set:
+        - env.terrain.mode=stairs
+        - >-
+          env.terrain.stairs.lanes=[
+          {tread: 0.32, riser: 0.04, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.08, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.12, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.14, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.16, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.18, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.20, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0}]
+        - env.terrain.stairs.landing=6.0
+        - env.terrain.stairs.lane_lin_vel_x=[0.3, 0.6]    # m/s, forward up the lanes
+        - env.terrain.stairs.lane_heading=[0.0, 0.0]      # rad, facing the stairs
+        - env.terrain.stairs.flat_field_columns=2         # 2 of 9 columns drive Table IV's full commands on flat ground
+        - env.terrain.stairs.flat_field_size=16.0         # m
+        - env.episode_length_s=12.0
+        - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
+        - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad: the tuck leans the hips forward
+        - env.rewards.scales.stairs_hop_ref=10.0
+        - env.rewards.scales.stairs_climb=100.0           # per metre of new height under both wheels
+        - env.termination.stall_time_s=3.0                # s: standing before a riser ends the episode ...
+        - env.rewards.scales.stall=-1500.0                # ... at the cost of a fall
+        - algorithm.hop_mix=1.0
+        - algorithm.hop_mix_iterations=[700, 1200]        # β_mix 1 to iteration 700, then linearly 0 at 1200
+    - name: anneal            # β_mix 1 -> 0 (set above): the policy takes the hop over from the reference
+      until: 1200
+      new_env: false
+      set: []
+    - name: climb             # the same lanes and field without the mix: the student learns the hop blind
+      until: 2300
+      new_env: false
+      set: []

@@ -264,6 +264,7 @@ class Rollout:
         self.hist = z(T, N, agent.history_len, agent.num_obs) if agent.student_encoder is not None else None
         self.priv = z(T, N, agent.num_privileged) if agent.priv_norm is not None else None
         self.next_priv = z(T, N, agent.num_privileged) if agent.world_model is not None else None
+        self.wm_valid = z(T, N) if agent.world_model is not None else None   # 0 where the simulation was unstable
         self.actions, self.mean = z(T, N, num_actions), z(T, N, num_actions)
         self.log_prob, self.values, self.rewards, self.dones = z(T, N), z(T, N), z(T, N), z(T, N)
         self.timeout_values = z(T, N)                # V(s_final) at time-out steps, else 0
@@ -370,6 +371,7 @@ class DynaWM:
             final = self._to(info["final_privileged"])
             if buf.next_priv is not None:
                 buf.next_priv[t] = ag.priv_norm(final)
+                buf.wm_valid[t] = self._to(~info["unstable"]).float()
             timeout = self._to(info["time_outs"])
             if timeout.any():                            # bootstrap time-outs with V(final state)
                 idx = timeout.nonzero().squeeze(1)
@@ -450,7 +452,9 @@ class DynaWM:
         b_ref = flat(buf.ref_actions)
         b_returns, b_adv = flat(b_returns), flat(b_adv)
         b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)        # joint normalization of both groups (CTS)
-        b_wm_valid = flat(buf.dones) == 0                            # s_{t+1} of a reset robot is not its successor
+        # s_{t+1} is final_privileged, the real successor also where the episode ended (fall, time-out);
+        # only an unstable simulation has none
+        b_wm_valid = None if buf.wm_valid is None else flat(buf.wm_valid) > 0
         b_is_student = self.is_student.repeat(T)                     # group mask, row t*N + i
         b_idx_t, b_idx_s = (~b_is_student).nonzero().squeeze(1), b_is_student.nonzero().squeeze(1)
         b_zs = None

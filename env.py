@@ -52,6 +52,7 @@ class ConfigError(ValueError):
 # [low, high] ranges; a range with low > high is an error that names it.
 RANGE_KEYS = tuple("env." + k for k in (
     "commands.lin_vel_x", "commands.ang_vel_z", "init.yaw", "terrain.step_height",
+    "terrain.stairs.lane_lin_vel_x", "terrain.stairs.lane_heading",
     "terrain.discrete_block_size", "observation.height_scan.x", "observation.height_scan.y",
     *(f"randomization.{r}" for r in ("added_base_mass", "com_x", "com_y", "com_z", "friction", "restitution",
                                      "kp_factor", "kd_factor", "motor_strength", "init_joint_factor"))))
@@ -73,11 +74,18 @@ def _check_ranges(cfg: dict, prefix: str = "") -> None:
             raise ConfigError(f"config range '{key}' has low > high: {node}")
 
 
+# sections whose entries are names of the user's choosing: a config file may add a schedule or a profile
+OPEN_SECTIONS = ("schedules.", "runner.profiles.")
+
+
 def merge_config(base: dict, override: dict, prefix: str = "") -> dict:
-    """Return base updated by override; every key of override must exist in base."""
+    """Return base updated by override; every key of override must exist in base (but in OPEN_SECTIONS)."""
     out = copy.deepcopy(base)
     for k, v in (override or {}).items():
         key = f"{prefix}{k}"
+        if k not in out and prefix in OPEN_SECTIONS:
+            out[k] = copy.deepcopy(v)
+            continue
         if k not in out:
             raise ConfigError(f"unknown config key '{key}'")
         if isinstance(out[k], dict):
@@ -150,6 +158,12 @@ LEGACY_VALUES = {
     "algorithm.hop_bc_actor_only": False,     # imitation trained θᵗ and θ
     "algorithm.hop_mix": 0.0,                 # no reference-hop action mix
     "algorithm.hop_mix_iterations": CURRENT,  # unused when hop_mix is 0
+    "env.terrain.stairs.flat_field_columns": 0,   # no flat field beside the lanes
+    "env.terrain.stairs.flat_field_size": CURRENT,
+    "env.terrain.stairs.lane_lin_vel_x": None,    # the lanes drove env.commands
+    "env.terrain.stairs.lane_heading": None,
+    "runner.schedule": None,                  # one stage to runner.iterations
+    "schedules": CURRENT,
 }
 
 
@@ -351,6 +365,10 @@ class Terrain:
         self.geometry = cfg["geometry"]
         if self.geometry not in ("boxes", "heightfield"):
             raise ConfigError(f"env.terrain.stairs.geometry must be boxes or heightfield, got '{self.geometry}'")
+        n_field = int(cfg["flat_field_columns"])
+        if n_field < 0:
+            raise ConfigError(f"env.terrain.stairs.flat_field_columns must be >= 0, got {n_field}")
+        field = float(cfg["flat_field_size"]) if n_field else 0.0
         profiles = []
         for lane in lanes:
             x = cfg["run_up"]
@@ -360,20 +378,23 @@ class Terrain:
                 x += lane["tread"] + rng.uniform(-1, 1) * lane["tread_noise"]
                 edges.append(x)
             profiles.append((np.array(edges[:-1]), np.array(tops[1:]), edges[-1], lane))
-        length = max(p[2] for p in profiles) + cfg["landing"]
+        length = max(max(p[2] for p in profiles) + cfg["landing"], field)
         lane_w = cfg["lane_width"]
         nb = int(round(cfg["border"] / hs))
         nx = int(round(length / hs)) + 2 * nb + 1
-        ny = int(round(lane_w * len(lanes) / hs)) + 2 * nb + 1
+        ny = int(round((lane_w * len(lanes) + field) / hs)) + 2 * nb + 1
         self.x0 = self.y0 = -nb * hs
         xs = self.x0 + np.arange(nx) * hs
         self.heights = np.zeros((nx, ny), np.float32)
-        self.lane_start_x = np.zeros(len(lanes))
-        self.lane_top_x = np.zeros(len(lanes))
-        self.lane_end_x = np.full(len(lanes), length)
+        self.num_lanes, n_cols = len(lanes), len(lanes) + n_field
+        self.lane_start_x = np.full(n_cols, np.nan)       # NaN on the flat field's columns: no flight there
+        self.lane_top_x = np.full(n_cols, np.nan)
+        self.lane_end_x = np.full(n_cols, length)
         self.lane_y = (np.arange(len(lanes)) + 0.5) * lane_w
-        self.origins = np.zeros((1, len(lanes), 3))
-        self.labels = np.zeros((1, len(lanes)))
+        self.origins = np.zeros((1, n_cols, 3))
+        self.labels = np.zeros((1, n_cols))
+        # the flat field (not in the paper): a square beside the last lane; its columns spawn at its centre
+        self.origins[0, len(lanes):] = (field / 2, lane_w * len(lanes) + field / 2, 0.0)
         boxes = []          # the solid steps and lips (collided with when geometry is boxes)
         for i, (edges, tops, top_x, lane) in enumerate(profiles):
             y_half = lane_w / 2
@@ -395,7 +416,7 @@ class Terrain:
             self.lane_start_x[i], self.lane_top_x[i] = edges[0], top_x
             self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)
             self.labels[0, i] = lane["riser"]
-        self.types = [f"lane{i}" for i in range(len(lanes))]
+        self.types = [f"lane{i}" for i in range(len(lanes))] + ["flat_field"] * n_field
         if self.geometry == "boxes":
             self.boxes = boxes
 
@@ -609,7 +630,10 @@ class WheelLeggedEnv:
         # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, README);
         # rewards.stepping_aids_where: everywhere pays them on every tile (a stepping stage, README)
         stairs_up_cols = [c for c, t in enumerate(self.terrain.types) if t == "stairs_up"]
-        self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols) | (self.terrain.mode == "stairs")
+        # stairs mode: robots on a stair lane (not on the flat field beside them, terrain.stairs.flat_field_columns)
+        self.on_lane = (self.terrain_type < self.terrain.num_lanes) if self.terrain.mode == "stairs" \
+            else np.zeros(N, bool)
+        self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols) | self.on_lane
         where = cfg["rewards"]["stepping_aids_where"]
         if where not in ("stairs_up", "everywhere"):
             raise ConfigError(f"env.rewards.stepping_aids_where must be stairs_up or everywhere, got '{where}'")
@@ -715,7 +739,7 @@ class WheelLeggedEnv:
         final_priv = self._privileged(self._proprio(clean=True), scan)
         final_priv[unstable] = 0.0
 
-        info = {"time_outs": time_out, "final_privileged": final_priv, "episode": {},
+        info = {"time_outs": time_out, "final_privileged": final_priv, "episode": {}, "unstable": unstable,
                 "num_unstable": int(unstable.sum())}
         ids = np.flatnonzero(done)
         if len(ids):
@@ -737,6 +761,9 @@ class WheelLeggedEnv:
         self.last_joint_vel = self.joint_vel.copy()
         self.last_base_vel_w = self._qvel[:, 0:3].copy()
         obs = self._observe(ids, scan)
+        # a robot that goes on has s_{t+1} = the next privileged observation, with the command updated above
+        # (resample, heading controller); built before that update, its command entries were one step old
+        final_priv[~done] = self.last_obs["privileged"][~done]
         info["terrain_level"] = float(self.terrain_level.mean())
         return obs, reward.astype(np.float32), done, info
 
@@ -1002,9 +1029,14 @@ class WheelLeggedEnv:
                  for k, n in enumerate(self.reward_terms)}
         stats["length_s"] = float(length_s.mean())
         stats["terrain_level"] = float(self.terrain_level[ids].mean())
-        if self.terrain.mode == "stairs":   # fraction of its lane's flight the base had passed, 0..1
-            start, top = self.stairs_start_x[ids], self.stairs_top_x[ids]
-            stats["stairs_climbed"] = float(np.clip((self.base_pos[ids, 0] - start) / (top - start), 0, 1).mean())
+        lane = ids[self.on_lane[ids]]
+        if len(lane):                       # fraction of its lane's flight the base had passed, 0..1
+            start, top = self.stairs_start_x[lane], self.stairs_top_x[lane]
+            stats["stairs_climbed"] = float(np.clip((self.base_pos[lane, 0] - start) / (top - start), 0, 1).mean())
+        field = ids[~self.on_lane[ids]] if self.terrain.mode == "stairs" else ids[:0]
+        if len(field) and "tracking_lin_vel" in self.reward_terms:   # flat driving beside the lanes
+            k = self.reward_terms.index("tracking_lin_vel")
+            stats["field_rew_tracking_lin_vel"] = float(np.mean(self.episode_sums[field, k] / length_s[~self.on_lane[ids]]))
         return stats
 
     def _update_curriculum(self, ids):
@@ -1056,10 +1088,20 @@ class WheelLeggedEnv:
         self.batch.set_const(ids)    # mass and CoM feed derived constants (subtree masses, inertias)
 
     def _resample_commands(self, ids):
-        c = self.cfg["commands"]
-        self.commands[ids, 0] = self.rng.uniform(*c["lin_vel_x"], len(ids))
-        if c["heading_command"]:   # ω_z follows in _update_heading_command, once the new yaw is known
-            self.heading_cmd[ids] = self.rng.uniform(*c["heading"], len(ids))
+        c, st = self.cfg["commands"], self.cfg["terrain"]["stairs"]
+        vx, heading = self.rng.uniform(*c["lin_vel_x"], len(ids)), None
+        if c["heading_command"]:
+            heading = self.rng.uniform(*c["heading"], len(ids))
+        # not in the paper: stairs mode may give the lanes commands of their own (forward, facing the stairs),
+        # while the flat field beside them keeps env.commands (Table IV); the draws above keep the RNG stream
+        lane = self.on_lane[ids]
+        if lane.any() and st["lane_lin_vel_x"] is not None:
+            vx[lane] = self.rng.uniform(*st["lane_lin_vel_x"], int(lane.sum()))
+        if lane.any() and heading is not None and st["lane_heading"] is not None:
+            heading[lane] = self.rng.uniform(*st["lane_heading"], int(lane.sum()))
+        self.commands[ids, 0] = vx
+        if heading is not None:    # ω_z follows in _update_heading_command, once the new yaw is known
+            self.heading_cmd[ids] = heading
         else:
             self.commands[ids, 1] = self.rng.uniform(*c["ang_vel_z"], len(ids))
         self.command_timer[ids] = 0.0
@@ -1088,8 +1130,9 @@ class WheelLeggedEnv:
         init = self.cfg["init"]
         xy = self.env_origins[ids, :2] + self.rng.uniform(-1, 1, (n, 2)) * init["xy_offset"]
         yaw = self.rng.uniform(*init["yaw"], n)
-        if self.terrain.mode == "stairs":      # evaluation lanes: start at the lane's start, facing +x
-            xy, yaw = self.env_origins[ids, :2], np.zeros(n)
+        if self.terrain.mode == "stairs":      # lanes: start at the lane's start, facing +x
+            lane = self.on_lane[ids]
+            xy[lane], yaw[lane] = self.env_origins[ids[lane], :2], 0.0
         # spawn above the highest terrain within reach of the wheels
         probe = np.linspace(-0.3, 0.3, 7)
         gx, gy = np.meshgrid(probe, probe, indexing="ij")

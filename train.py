@@ -1,12 +1,15 @@
 """Train DynaWM or one of its baselines (paper §IV-B) on the MuJoCo wheel-legged env.
 
-    python train.py                                  # the paper's method: --method dynawm --wm res --mt on
-    python train.py --method cts                     # CTS baseline (world model off, direct MSE)
+    python train.py --wm res --mt on                 # DynaWM through the default schedule (stairs)
+    python train.py --method cts                     # CTS baseline (world model off, direct MSE), same schedule
+    python train.py --schedule paper                 # the paper's setup alone (curriculum, Table III, no aids)
     python train.py --wm mlp --mt off --set runner.num_envs=256 --iterations 100
     python train.py --profile paper                  # the paper's 4000 envs (3000/1000) and CTS network sizes
     python train.py --resume runs/X/checkpoints/last.pt --run-dir runs/X   # continue in place
 
 Every hyperparameter lives in config.yaml; `--set key=value` overrides any of them (unknown keys are errors).
+A run follows a schedule of config.yaml's `schedules:` (schedule.py): stages with their own overrides, run in
+this one process and run folder, with checkpoints/stage_<name>.pt at the end of each.
 A run folder runs/<YYYYmmdd-HHMMSS>-<variant>/ holds config.yaml (resolved), metrics.csv, curves.png and
 checkpoints/ (last.pt, periodic ckpt_<it>.pt, and a slim final.pt at the end; evaluate.py --export writes
 the deployable TorchScript policy.pt).
@@ -20,19 +23,19 @@ import shutil
 import signal
 import sys
 import time
-from collections import deque
 
 import numpy as np
 import torch
 import yaml
 
 import dynawm
+import schedule
 from env import ConfigError, WheelLeggedEnv, apply_overrides, load_config, upgrade_config
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
 METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
                   "robust": {"wm": "off", "mt": "off"}}
-BASE_COLUMNS = ["iteration", "total_steps", "wall_s", "collect_s", "update_s", "steps_per_s", "episodes",
+BASE_COLUMNS = ["iteration", "stage", "total_steps", "wall_s", "collect_s", "update_s", "steps_per_s", "episodes",
                 "ep_return", "ep_length_s", "terrain_level", "num_unstable"]
 
 
@@ -40,13 +43,15 @@ def parse_args(argv):
     p = argparse.ArgumentParser(description="Train DynaWM (Algorithm 1) or a §IV-B baseline.",
                                 epilog="Example: python train.py --wm res --mt on --iterations 200")
     p.add_argument("--config", default="config.yaml", help="YAML config (default: config.yaml)")
+    p.add_argument("--schedule", help="stage list from schedules in config.yaml: stairs (default), paper, flat")
     p.add_argument("--profile", help="named override list from runner.profiles in config.yaml, e.g. paper")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set algorithm.tau=0.95 (repeatable)")
     p.add_argument("--method", choices=dynawm.METHODS, help="dynawm (default) | cts | rma | robust")
     p.add_argument("--wm", choices=("res", "resnet", "mlp", "off"), help="world model (dynawm only)")
     p.add_argument("--mt", choices=("on", "off"), help="momentum target encoder (dynawm only)")
-    p.add_argument("--iterations", type=int, help="total iterations (runner.iterations)")
+    p.add_argument("--iterations", type=int,
+                   help="total iterations (runner.iterations; default: the end of the schedule)")
     p.add_argument("--max-minutes", type=float, metavar="MIN",
                    help="stop and save after this much training wall time, summed over resumes (runner.max_wall_min)")
     p.add_argument("--num-envs", type=int, help="robots (runner.num_envs)")
@@ -84,21 +89,24 @@ def cli_overrides(args) -> list:
         out.append(f"algorithm.momentum_target={'true' if args.mt == 'on' else 'false'}")
     if args.max_minutes is not None:                     # fixed-point: YAML reads 1e-05 as a string
         out.append(f"runner.max_wall_min={args.max_minutes:.12f}")
-    for flag, key in (("iterations", "runner.iterations"), ("num_envs", "runner.num_envs"),
-                      ("seed", "runner.seed"), ("device", "runner.device")):
+    for flag, key in (("schedule", "runner.schedule"), ("iterations", "runner.iterations"),
+                      ("num_envs", "runner.num_envs"), ("seed", "runner.seed"), ("device", "runner.device")):
         if getattr(args, flag) is not None:
             out.append(f"{key}={getattr(args, flag)}")
     return out
 
 
-def resolve_config(args, ckpt=None) -> dict:
-    """config.yaml (or the checkpoint's config on --resume) <- profile <- --set <- flags."""
-    profile = []
+def resolve_base(args, ckpt=None) -> tuple:
+    """(base, overrides): base = config.yaml (or the checkpoint's base config on --resume) <- profile <- --set
+    <- flags, before any stage's overrides; `overrides` are the run's own (profile, --set, flags, and on
+    --resume the training's before them), applied again on top of every stage's, so that they always win."""
+    profile, earlier = [], []
     if ckpt is not None:
-        cfg, filled = upgrade_config(ckpt["config"])
+        cfg, filled = upgrade_config(ckpt.get("base_config", ckpt["config"]))
         if filled:
             print(f"note: {args.resume} predates config keys {filled}; using the values that reproduce its "
                   "training (env.LEGACY_VALUES)", file=sys.stderr)
+        earlier = list(ckpt.get("overrides", []))
     else:
         cfg = load_config(args.config)
     if args.profile:
@@ -106,13 +114,35 @@ def resolve_config(args, ckpt=None) -> dict:
         if args.profile not in profiles:
             raise ConfigError(f"unknown profile '{args.profile}' (runner.profiles has {sorted(profiles)})")
         profile = profiles[args.profile]
-    cfg = apply_overrides(cfg, [*profile, *args.set, *cli_overrides(args)])
-    dynawm.resolve_variant(cfg["algorithm"])            # fails early, naming the inconsistent key
+    mine = [*profile, *args.set, *cli_overrides(args)]
+    return apply_overrides(cfg, mine), [*earlier, *mine]
+
+
+def check_stage_config(cfg: dict) -> None:
+    """One-line ConfigError (or ValueError) for a stage config that would fail later, before any work."""
+    dynawm.resolve_variant(cfg["algorithm"])            # names the inconsistent key
     dynawm.hop_mix_weight(cfg["algorithm"], 0)          # ... and a bad reference-hop mix schedule
     limit = cfg["runner"]["max_wall_min"]
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or limit <= 0):
         raise ConfigError(f"runner.max_wall_min must be a positive number of minutes or null, got {limit!r}")
-    return cfg
+
+
+def resolve_schedule(base: dict, overrides: list) -> tuple:
+    """(stages, the config of each stage, total iterations), every stage checked before any work."""
+    stages = schedule.stages_of(base)
+    configs = [schedule.stage_config(base, stages, k, overrides) for k in range(len(stages))]
+    for k, cfg in enumerate(configs):
+        check_stage_config(cfg)
+        if k and not stages[k]["new_env"] and cfg["env"]["terrain"] != configs[k - 1]["env"]["terrain"]:
+            raise ConfigError(f"schedules.{base['runner']['schedule']}[{k}] ({stages[k]['name']}) changes "
+                              "env.terrain: the robots cannot carry over to another terrain, set new_env: true")
+    return stages, configs, schedule.total_iterations(configs[-1], stages)
+
+
+def resolve_config(args, ckpt=None) -> dict:
+    """The config the run starts with: its schedule's stage at iteration 0 (or at the checkpoint's iteration)."""
+    stages, configs, _ = resolve_schedule(*resolve_base(args, ckpt))
+    return configs[schedule.stage_index(stages, ckpt["iteration"] if ckpt else 0)]
 
 
 class EpisodeStats:
@@ -122,7 +152,6 @@ class EpisodeStats:
     def __init__(self, num_envs: int, is_student=None):
         self.ret = np.zeros(num_envs)
         self.is_student = np.zeros(num_envs, bool) if is_student is None else np.asarray(is_student, bool)
-        self.recent = deque(maxlen=100)                  # returns of the last 100 episodes (progress bar)
         self.reset_iteration()
 
     def reset_iteration(self):
@@ -135,7 +164,6 @@ class EpisodeStats:
             finished = self.ret[done]
             self.ep_returns.extend(finished.tolist())
             self.ep_returns_student.extend(self.ret[done & self.is_student].tolist())
-            self.recent.extend(finished.tolist())
             self.ret[done] = 0.0
         if info["episode"]:
             self.ep_info.append(info["episode"])
@@ -206,12 +234,16 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
         pts = [p for p in pts if np.isfinite(p[1])]      # PC-corr is nan where every label is equal (flat)
         return [p[0] for p in pts], [p[1] for p in pts]
 
+    from matplotlib.ticker import MaxNLocator
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    panels = [("(a) prediction loss L_pred", [("loss_pred", "-")]),
-              ("(b) episode reward", [("ep_return", "-"), ("ep_return_student", "--")]),
-              ("(c) terrain level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
-              ("(d) PC-correlation (height)", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")])]
-    for ax, (title, keys) in zip(axes, panels):
+    panels = [("(a) prediction loss L_pred", "L_pred (eq. 5)", [("loss_pred", "-")]),
+              ("(b) episode reward", "episode return", [("ep_return", "-"), ("ep_return_student", "--")]),
+              ("(c) terrain level", "curriculum level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
+              ("(d) PC-correlation (height)", "PC-Corr", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")])]
+    # stage boundaries of a scheduled run (metrics.csv's stage column; the first run's, when overlaid)
+    bounds = [(int(a["iteration"]), b["stage"]) for a, b in zip(runs[0], runs[0][1:])
+              if a.get("stage") and b.get("stage") and a["stage"] != b["stage"]]
+    for ax, (title, ylabel, keys) in zip(axes, panels):
         for k, (rows, label) in enumerate(zip(runs, labels)):
             for key, style in keys:
                 x, y = series(rows, key)
@@ -221,12 +253,18 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
                             marker="." if len(x) < 30 else None)
         ax.set_title(title)
         ax.set_xlabel("iteration")
+        ax.set_ylabel(ylabel)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         if keys[0][0] == "loss_pred" and ax.lines:
             ax.set_yscale("log")
         if (len(keys) > 1 or len(runs) > 1) and ax.lines:
             ax.legend(fontsize=7)
         if not ax.lines:
             ax.text(0.5, 0.5, "no data yet", ha="center", va="center", transform=ax.transAxes)
+        for x, name in bounds:          # the stage that starts after iteration x
+            ax.axvline(x, color="0.6", lw=0.8, ls=":")
+            ax.text(x, 1.0, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7, color="0.4",
+                    rotation=90, va="top", ha="left")
     fig.tight_layout()
     fig.savefig(out_path, dpi=90)
     plt.close(fig)
@@ -277,6 +315,16 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def restore_optimizers(trainer, states: dict, old_alg: dict, skip=()) -> None:
+    """Load the optimizer states of a checkpoint or of the previous stage into `trainer`. An optimizer the
+    states lack starts afresh, as does the imitation step's when its networks changed (hop_bc_actor_only)."""
+    bc_nets_changed = old_alg["hop_bc_actor_only"] != trainer.alg["hop_bc_actor_only"]
+    for k, opt in trainer.optimizers.items():
+        if k in skip or k not in states or (k == "hop_bc" and bc_nets_changed):
+            continue
+        opt.load_state_dict(states[k])
+
+
 class Run:
     """Everything one training run holds: config, env, agent, trainer, run folder, logs."""
 
@@ -288,7 +336,10 @@ class Run:
         ckpt = dynawm.read_checkpoint(args.resume) if args.resume else None
         if ckpt is not None and "optimizer" not in ckpt:
             raise ValueError(f"{args.resume} is a slim checkpoint (no optimizer/env state); resume needs a full one")
-        self.cfg = cfg = resolve_config(args, ckpt)
+        self.base, self.overrides = resolve_base(args, ckpt)
+        self.stages, self.configs, self.total = resolve_schedule(self.base, self.overrides)
+        self.k = schedule.stage_index(self.stages, ckpt["iteration"] if ckpt else 0)
+        self.cfg = cfg = self.configs[self.k]
         run = cfg["runner"]
         device = run["device"] if run["device"] != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
         if device.startswith("cuda") and not torch.cuda.is_available():
@@ -309,15 +360,9 @@ class Run:
                 raise ConfigError(f"--new-student: method {self.agent.method} has no distilled student")
             fresh = dynawm.STUDENT_NETWORKS if args.new_student else ()
             dynawm.load_networks(self.agent, ckpt, skip=fresh)
-            # the imitation step's optimizer starts afresh when this resume switches it on or changes its networks
-            bc_nets_changed = (upgrade_config(ckpt["config"])[0]["algorithm"]["hop_bc_actor_only"]
-                               != cfg["algorithm"]["hop_bc_actor_only"])
-            for k, opt in self.trainer.optimizers.items():
-                if k == "hop_bc" and (k not in ckpt["optimizer"] or bc_nets_changed):
-                    continue
-                if k == "student" and args.new_student:  # Adam moments of the old θˢ, ξ do not fit the new ones
-                    continue
-                opt.load_state_dict(ckpt["optimizer"][k])
+            # Adam moments of the old θˢ, ξ do not fit new ones
+            restore_optimizers(self.trainer, ckpt["optimizer"], upgrade_config(ckpt["config"])[0]["algorithm"],
+                               skip=("student",) if args.new_student else ())
             set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
@@ -336,8 +381,8 @@ class Run:
         self.dir = args.run_dir or os.path.join(run["run_root"], f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{self.variant}")
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
         os.makedirs(self.ckpt_dir, exist_ok=True)
-        with open(os.path.join(self.dir, "config.yaml"), "w") as f:
-            yaml.safe_dump(cfg, f, sort_keys=False)
+        with open(os.path.join(self.dir, "config.yaml"), "w") as f:   # --config of this file reruns the run
+            yaml.safe_dump(self.base, f, sort_keys=False)
         self.metrics_path = os.path.join(self.dir, "metrics.csv")
         fields = [*BASE_COLUMNS, *(f"rew_{t}" for t in env.reward_terms), "pc_corr_teacher", "pc_corr_student"]
         self.log = MetricsLog(self.metrics_path, fields, self.start)
@@ -347,20 +392,42 @@ class Run:
         return round(self.wall_offset + time.time() - self.t_start, 2)
 
     def save(self, iteration: int, periodic: bool) -> dict:
-        """Full checkpoint to checkpoints/last.pt (and ckpt_<it>.pt when periodic), atomically."""
+        """Full checkpoint to checkpoints/last.pt (and ckpt_<it>.pt when periodic, stage_<name>.pt at the end
+        of a stage), atomically."""
         ck = dynawm.make_checkpoint(self.cfg, self.agent, iteration, self.env.obs_layout, self.env.privileged_layout,
                                     self.env.num_actions, trainer=self.trainer, rng=rng_state(),
                                     env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
-        ck["wall_s"] = self.wall_s()
+        ck.update(wall_s=self.wall_s(), base_config=self.base, overrides=self.overrides,
+                  stage=self.stages[self.k]["name"])
         last = os.path.join(self.ckpt_dir, "last.pt")
         dynawm.save_checkpoint(last, ck)
         if periodic:
             shutil.copyfile(last, os.path.join(self.ckpt_dir, f"ckpt_{iteration:06d}.pt"))
+        if iteration == self.stages[self.k]["until"]:
+            shutil.copyfile(last, os.path.join(self.ckpt_dir, f"stage_{self.stages[self.k]['name']}.pt"))
         return ck
+
+    def enter_stage(self, k: int) -> None:
+        """Switch to stage k at its first iteration: its config, the env rebuilt from it (robots reset where the
+        stage says new_env, carried over otherwise), and a trainer for it with the optimizers' state kept."""
+        old_env, old_alg, st = self.env, self.cfg["algorithm"], self.stages[k]
+        self.k, self.cfg = k, self.configs[k]
+        env = WheelLeggedEnv(self.cfg["env"], old_env.num_envs, seed=self.cfg["runner"]["seed"])
+        if st["new_env"]:
+            self.obs = env.reset()
+            self.stats.ret[:] = 0.0
+        else:
+            env.load_state_dict(old_env.state_dict())
+            self.obs = env.get_observations()
+        states = {name: opt.state_dict() for name, opt in self.trainer.optimizers.items()}
+        self.trainer = dynawm.DynaWM(self.agent, self.cfg, env.num_envs, self.device)
+        restore_optimizers(self.trainer, states, old_alg)
+        self.env = env
+        del old_env
 
     def train(self, progress: bool) -> int:
         """Iterations start+1 .. runner.iterations; returns the process exit code."""
-        cfg, run, env, stats = self.cfg, self.cfg["runner"], self.env, self.stats
+        run, stats = self.cfg["runner"], self.stats
         last = os.path.join(self.ckpt_dir, "last.pt")
         stop = {"requested": False}
 
@@ -373,18 +440,28 @@ class Run:
 
         # SIGTERM (a scheduler's or `timeout`'s stop) is treated like a first Ctrl-C
         old_handlers = {sig: signal.signal(sig, on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
-        total, bar, buf, self.t_start = run["iterations"], None, None, time.time()
+        total, bar, buf, self.t_start = self.total, None, None, time.time()
+        final = os.path.join(self.ckpt_dir, "final.pt")
         limit_s = None if run["max_wall_min"] is None else 60.0 * run["max_wall_min"]
         if progress:
             from tqdm import tqdm
-            bar = tqdm(total=total, initial=self.start, desc=self.variant, unit="it", dynamic_ncols=True)
-        print(f"run folder: {self.dir}  ({self.variant}, {env.num_envs} robots, {self.device})", file=sys.stderr)
+            bar = tqdm(total=total, initial=self.start, unit="it", dynamic_ncols=True)   # ETA: the whole schedule
+        plan = ", ".join(f"{st['name']} to {min(st['until'], total)}" for st in self.stages[:schedule.stage_index(
+            self.stages, total) + 1])
+        print(f"run folder: {self.dir}  ({self.variant}, {self.env.num_envs} robots, {self.device}; "
+              f"schedule {run['schedule'] or '-'}: {plan})", file=sys.stderr)
         try:
             if limit_s is not None and self.wall_s() >= limit_s:
                 print(f"time limit: the checkpoint has {self.wall_s():.0f} s of training >= runner.max_wall_min "
                       f"{run['max_wall_min']}; nothing to do (raise --max-minutes to continue)", file=sys.stderr)
                 return 0
             for it in range(self.start + 1, total + 1):
+                if schedule.stage_index(self.stages, it) != self.k:
+                    self.enter_stage(schedule.stage_index(self.stages, it))
+                    buf = None
+                cfg, env, stage = self.cfg, self.env, self.stages[self.k]["name"]
+                if bar is not None:
+                    bar.set_description(f"{self.variant} {stage}")
                 stats.reset_iteration()
                 t0 = time.perf_counter()
                 mix = dynawm.hop_mix_weight(cfg["algorithm"], it)
@@ -393,12 +470,13 @@ class Run:
                 try:
                     losses = self.trainer.update(buf)
                 except dynawm.NonFiniteLoss as e:
-                    print(f"error: {e} at iteration {it}; stopping. The last good checkpoint stays: {last}",
-                          file=sys.stderr)
+                    kept = f"the last good checkpoint stays: {last}" if os.path.isfile(last) else \
+                        "no checkpoint was written before it"
+                    print(f"error: {e} at iteration {it}; stopping, {kept}", file=sys.stderr)
                     return 1
                 t2 = time.perf_counter()
                 steps = env.num_envs * cfg["algorithm"]["num_steps"]
-                row = {"iteration": it, "total_steps": it * steps, "wall_s": self.wall_s(),
+                row = {"iteration": it, "stage": stage, "total_steps": it * steps, "wall_s": self.wall_s(),
                        "collect_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4),
                        "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(env.terrain_level_by_type()), **losses}
                 if cfg["algorithm"]["hop_mix"]:
@@ -408,18 +486,20 @@ class Run:
                 self.log.write(row)
                 if bar is not None:
                     bar.update(1)
-                    post = {"reward": f"{np.mean(stats.recent):.2f}" if stats.recent else "-",
+                    # ep_return: metrics.csv's, the mean return of the episodes that ended in this iteration
+                    post = {"ep_return": f"{row['ep_return']:.2f}" if row["ep_return"] != "" else "-",
                             "terrain": f"{stats.terrain_level:.2f}", "sps": f"{row['steps_per_s']:.0f}"}
                     if limit_s is not None:                 # the bar's ETA counts iterations; this, the time limit
                         post["limit_in"] = f"{max(0.0, limit_s - row['wall_s']) / 60:.1f}min"
                     bar.set_postfix(post)
                 out_of_time = limit_s is not None and row["wall_s"] >= limit_s
                 finished = it == total or out_of_time
-                if it % run["save_interval"] == 0 or finished or stop["requested"]:
+                stage_end = it == self.stages[self.k]["until"]
+                if it % run["save_interval"] == 0 or finished or stage_end or stop["requested"]:
                     ck = self.save(it, periodic=it % run["save_interval"] == 0)
                     plot_curves(self.metrics_path, os.path.join(self.dir, "curves.png"))
                     if finished:
-                        dynawm.save_checkpoint(os.path.join(self.ckpt_dir, "final.pt"), dynawm.slim_checkpoint(ck))
+                        dynawm.save_checkpoint(final, dynawm.slim_checkpoint(ck))
                 if out_of_time and it < total:
                     print(f"time limit: {row['wall_s']:.0f} s of training >= runner.max_wall_min "
                           f"{run['max_wall_min']}; saved iteration {it} to {last} and final.pt", file=sys.stderr)
@@ -427,6 +507,7 @@ class Run:
                 if stop["requested"]:
                     print(f"interrupted: saved iteration {it} to {last}", file=sys.stderr)
                     return 0
+            print(f"done: {final}\nnext: python evaluate.py {final}", file=sys.stderr)
             return 0
         except KeyboardInterrupt:
             print(f"\nquit without saving; the last checkpoint stays in {self.ckpt_dir}", file=sys.stderr)

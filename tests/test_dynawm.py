@@ -61,12 +61,14 @@ class FakeEnv:
         timeout = np.zeros(self.num_envs, bool)
         if self.t == 1:
             done[1] = timeout[1] = True
+        unstable = np.zeros(self.num_envs, bool)
         if self.t == 2:
-            done[2] = True
+            done[2] = unstable[2] = True
         self.t += 1
         self.final = self.rng.normal(size=(self.num_envs, NUM_PRIV)).astype(np.float32)
         obs = self._obs()
-        return obs, np.ones(self.num_envs, np.float32), done, {"time_outs": timeout, "final_privileged": self.final}
+        return obs, np.ones(self.num_envs, np.float32), done, {"time_outs": timeout, "final_privileged": self.final,
+                                                               "unstable": unstable}
 
 
 # ------------------------------------------------------------------ GAE, PPO, EMA, losses by hand
@@ -176,9 +178,10 @@ def test_l_pred_is_eq5_over_valid_transitions_only():
         pred = ag.world_model(ag.teacher_encoder(s), s, a)
         expected = ((pred[0] - nxt[0]).square().sum() + (pred[2] - nxt[2]).square().sum()) / 2
         assert D.loss_pred(ag, s, a, nxt, valid).item() == pytest.approx(expected.item(), rel=1e-6)
-    # in the update, the rows of robots that were reset are the invalid ones (FakeEnv: robot 1 at t=1)
+    # in the update, only an unstable simulation's row is invalid (FakeEnv: robot 2 at t=2); a time-out's
+    # final_privileged (robot 1 at t=1) is its real successor and is trained on
     buf = _rollout(tr, FakeEnv())
-    buf.next_priv[1, 1] = float("nan")
+    assert buf.wm_valid[1, 1] == 1 and buf.wm_valid[2, 2] == 0 and buf.wm_valid.sum() == buf.wm_valid.numel() - 1
     buf.next_priv[2, 2] = float("nan")
     assert math.isfinite(tr.update(buf)["loss_pred"])
 

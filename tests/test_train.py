@@ -173,7 +173,7 @@ def test_paper_profile_and_flags_resolve():
     assert dynawm.variant_name(cts) == "cts"
     with pytest.raises(train.ConfigError, match="unknown profile"):
         train.resolve_config(train.parse_args(["--profile", "nope"]))
-    flat = train.resolve_config(train.parse_args(["--profile", "flat", "--max-minutes", "30"]))
+    flat = train.resolve_config(train.parse_args(["--schedule", "flat", "--max-minutes", "30"]))
     assert flat["env"]["terrain"]["mode"] == "flat" and flat["runner"]["num_envs"] == 512
     assert flat["runner"]["max_wall_min"] == 30.0
     for bad in ("-1", "0"):
@@ -248,6 +248,9 @@ def test_resume_fills_keys_added_since_with_their_old_values(tmp_path, capsys):
     assert main_in_process("--iterations", "1", "--run-dir", d) == 0
     last = os.path.join(d, "checkpoints", "last.pt")
     ck = torch.load(last, weights_only=True)
+    for key in ("base_config", "overrides", "stage"):             # as written before schedules existed
+        del ck[key]
+    del ck["config"]["runner"]["schedule"], ck["config"]["schedules"]
     del ck["config"]["env"]["terrain"]["stairs_geometry"]      # as written before these keys existed
     del ck["config"]["env"]["rewards"]["scales"]["stairs_air_time"]
     del ck["env_state"]["env"]["wheel_air_time"]
@@ -256,6 +259,7 @@ def test_resume_fills_keys_added_since_with_their_old_values(tmp_path, capsys):
     assert main_in_process("--resume", last, "--iterations", "2", "--run-dir", d) == 0
     err = capsys.readouterr().err
     assert "env.terrain.stairs_geometry" in err and "env.rewards.scales.stairs_air_time" in err
+    assert "runner.schedule" in err                              # one stage to runner.iterations
     cfg = torch.load(last, weights_only=True)["config"]
     assert cfg["env"]["terrain"]["stairs_geometry"] == "heightfield"    # what it trained on
     assert cfg["env"]["rewards"]["scales"]["stairs_air_time"] == 0.0
