@@ -17,7 +17,6 @@ the deployable TorchScript policy.pt).
 import argparse
 import csv
 import datetime
-import importlib.util
 import os
 import shutil
 import signal
@@ -31,6 +30,7 @@ import yaml
 import dynawm
 import schedule
 from env import ConfigError, WheelLeggedEnv, apply_overrides, load_config, upgrade_config
+from metrics import pc_correlation
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
 METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
@@ -186,16 +186,7 @@ class EpisodeStats:
 
 
 def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
-    """Student/teacher PC-correlation with terrain height on this rollout, via evaluate.pc_correlation.
-
-    Skipped (empty dict) while evaluate.py or its pc_correlation is absent.
-    """
-    if importlib.util.find_spec("evaluate") is None:
-        return {}
-    import evaluate
-    metric = getattr(evaluate, "pc_correlation", None)
-    if metric is None:
-        return {}
+    """Student/teacher PC-correlation with terrain height on this rollout (metrics.pc_correlation)."""
     labels = buf.terrain_label.reshape(-1)
     rows = np.arange(0, labels.size, max(1, labels.size // max_samples))[:max_samples]  # strided: no RNG use
     idx = torch.as_tensor(rows, device=buf.obs.device)
@@ -203,10 +194,10 @@ def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
     with torch.no_grad():
         if agent.teacher_encoder is not None:
             z = agent.teacher_encoder(buf.priv.flatten(0, 1)[idx])
-            out["pc_corr_teacher"] = float(metric(z.cpu().numpy(), labels[rows]))
+            out["pc_corr_teacher"] = float(pc_correlation(z.cpu().numpy(), labels[rows]))
         if agent.student_encoder is not None:
             z = agent.student_encoder(buf.hist.flatten(0, 1)[idx])
-            out["pc_corr_student"] = float(metric(z.cpu().numpy(), labels[rows]))
+            out["pc_corr_student"] = float(pc_correlation(z.cpu().numpy(), labels[rows]))
     return out
 
 

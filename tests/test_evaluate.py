@@ -13,6 +13,8 @@ sys.path.insert(0, ROOT)
 import dynawm  # noqa: E402
 import env as E  # noqa: E402
 import evaluate as ev  # noqa: E402
+import metrics  # noqa: E402
+import report  # noqa: E402
 
 RESULT_KEYS = {"format_version", "checkpoint", "variant", "method", "method_label", "paper_key", "iteration",
                "policy", "robot", "protocol", "success", "table5", "flat", "representation", "wall_time_s"}
@@ -82,7 +84,7 @@ def test_quick_writes_every_output_with_documented_keys(quick_out):
     n = lat["height"].shape[0]
     assert n == sum(rep["num_samples_per_run"]) > 0
     assert lat["teacher"].shape == lat["student"].shape == (n, 32)
-    risers = np.array(ev.PROTOCOL["probe"]["risers_m"])
+    risers = np.array(report.PROTOCOL["probe"]["risers_m"])
     assert np.abs(lat["height"][:, None] - risers[None]).min(axis=1).max() < 1e-6  # labels = lane risers
     lo, hi = res["protocol"]["training_friction_range"]
     assert np.all((lat["friction"] >= lo - 1e-6) & (lat["friction"] <= hi + 1e-6))
@@ -157,7 +159,7 @@ def test_flat_only_gives_the_full_runs_flat_section_and_mixes_in_compare(trained
 
 def _rollout_histories(ckpt_path, steps=40):
     cfg, agent, ckpt = dynawm.load_checkpoint(ckpt_path)
-    c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
+    c = ev.scene_env_cfg(cfg["env"], [report._lane(0.32, 0.16, 10)], 0.5, 30.0)
     env = ev.make_env(c, 4, 0, ckpt)
     act = ev.make_actor(agent, "student")
     obs = env.reset()
@@ -192,7 +194,7 @@ def test_export_round_trip_in_fresh_process(trained_ckpt, tmp_path):
 
 def test_policy_json_rebuilds_the_env_observation(trained_ckpt, tmp_path):
     cfg, agent, ckpt = dynawm.load_checkpoint(trained_ckpt)
-    c = ev.scene_env_cfg(cfg["env"], [ev._lane(0.32, 0.16, 10)], 0.5, 30.0)
+    c = ev.scene_env_cfg(cfg["env"], [report._lane(0.32, 0.16, 10)], 0.5, 30.0)
     env = ev.make_env(c, 3, 1, ckpt)
     spec = ev.policy_spec(cfg, ckpt, env)
     env.reset()
@@ -255,9 +257,9 @@ def test_policy_choice_per_method():
     assert ev.choose_policy(agent("rma"), None) == "teacher"
     assert ev.choose_policy(agent("robust"), None) == "student"
     assert ev.choose_policy(agent("cts"), None) == "student"
-    with pytest.raises(ev.EvalError, match="no student encoder"):
+    with pytest.raises(report.EvalError, match="no student encoder"):
         ev.choose_policy(agent("rma"), "student")
-    with pytest.raises(ev.EvalError, match="no teacher encoder"):
+    with pytest.raises(report.EvalError, match="no teacher encoder"):
         ev.choose_policy(agent("robust"), "teacher")
 
 
@@ -266,14 +268,14 @@ def test_run_stairs_outcomes_on_the_real_env(trained_ckpt, monkeypatch):
     # tips over in ~0.7 s (a fall), but a 0.3 s time limit comes first (a stall); legs driven to
     # their limits fold the robot onto the ground (a fall).
     cfg, agent, ckpt = dynawm.load_checkpoint(trained_ckpt)
-    lanes = [ev._lane(0.32, 0.16, 10)]
-    for action, cap, expected in ((0.0, 0.3, ev.OUTCOME_STALLED), (0.0, 3.0, ev.OUTCOME_FELL),
-                                  (10.0, 3.0, ev.OUTCOME_FELL)):
+    lanes = [report._lane(0.32, 0.16, 10)]
+    for action, cap, expected in ((0.0, 0.3, metrics.OUTCOME_STALLED), (0.0, 3.0, metrics.OUTCOME_FELL),
+                                  (10.0, 3.0, metrics.OUTCOME_FELL)):
         monkeypatch.setattr(ev, "make_actor", lambda agent, policy, a=action: (
             lambda obs: np.full((obs["obs"].shape[0], 8), a, np.float32)))
         out = ev.run_stairs(agent, "student", ckpt, cfg["env"], lanes, 2, 0.5, 0, max_time_s=cap)
         assert list(out["outcome"]) == [expected] * 2, (action, cap, out["outcome"])
-        if expected == ev.OUTCOME_STALLED:
+        if expected == metrics.OUTCOME_STALLED:
             assert np.allclose(out["time_s"], cap)  # decided exactly at the capped time limit
         else:
             assert (out["time_s"] < cap).all()
@@ -313,9 +315,9 @@ def test_compare_names_a_changed_robot_xml(trained_ckpt):
     changed = {**sig, "robot_sha1": "0" * 40}
     older = {**sig, "robot_sha1": None}            # a checkpoint written before the field existed
     mk = lambda robot, name: {"robot": robot, "checkpoint": name}  # noqa: E731
-    with pytest.raises(ev.EvalError, match="robot_sha1"):
-        ev.check_same_robot([mk(sig, "a"), mk(changed, "b")])
-    ev.check_same_robot([mk(sig, "a"), mk(older, "b")])
+    with pytest.raises(report.EvalError, match="robot_sha1"):
+        report.check_same_robot([mk(sig, "a"), mk(changed, "b")])
+    report.check_same_robot([mk(sig, "a"), mk(older, "b")])
 
 
 def test_custom_risers_align_the_paper_columns(quick_out):
@@ -327,14 +329,14 @@ def test_custom_risers_align_the_paper_columns(quick_out):
     res["success"]["grid"] = grid
     res["success"]["by_riser"] = {"0.04": res["success"]["by_riser"]["0.16"], "0.12": res["success"]["by_riser"]["0.12"]}
     res["protocol"]["risers_m"] = [0.04, 0.12]
-    md = ev.tables_markdown([res], ev.load_paper_results())
+    md = report.tables_markdown([res], report.load_paper_results())
     row = next(ln for ln in md.splitlines() if ln.startswith("| Ours | 35 cm |"))
     cols = [c.strip() for c in row.strip("|").split("|")]
     assert len(cols) == 2 + 2 + 2        # method, width, two risers of ours, two paper columns
     assert cols[4:] == ["–", "98.0 ± 1.4"]   # no paper number at 4 cm; the paper's 35 cm x 12 cm cell
     other = json.loads((quick_out / "results.json").read_text())
-    with pytest.raises(ev.EvalError, match="different Table II risers"):
-        ev.tables_markdown([res, other], ev.load_paper_results())
+    with pytest.raises(report.EvalError, match="different Table II risers"):
+        report.tables_markdown([res, other], report.load_paper_results())
 
 
 def test_bad_risers_fail_with_one_line(trained_ckpt, tmp_path):
@@ -347,7 +349,7 @@ def test_bad_risers_fail_with_one_line(trained_ckpt, tmp_path):
 def test_scene_holds_heading_where_training_used_heading_commands():
     import env as E
     cfg = E.load_config()["env"]
-    c = ev.scene_env_cfg(cfg, [ev._lane(0.3, 0.12, 10)], 0.5, 30.0)
+    c = ev.scene_env_cfg(cfg, [report._lane(0.3, 0.12, 10)], 0.5, 30.0)
     assert c["commands"]["heading"] == [0.0, 0.0] and c["commands"]["ang_vel_z"] == cfg["commands"]["ang_vel_z"]
     e = E.WheelLeggedEnv(c, 2, seed=0)
     e.reset()
@@ -358,7 +360,7 @@ def test_scene_holds_heading_where_training_used_heading_commands():
     assert e.commands[:, 1] == pytest.approx([-0.1, -0.1], abs=1e-6)   # 0.5/s x (0 - 0.2 rad)
     assert e.commands[:, 0] == pytest.approx([0.5, 0.5])
     cfg["commands"]["heading_command"] = False
-    c = ev.scene_env_cfg(cfg, [ev._lane(0.3, 0.12, 10)], 0.5, 30.0)
+    c = ev.scene_env_cfg(cfg, [report._lane(0.3, 0.12, 10)], 0.5, 30.0)
     assert c["commands"]["ang_vel_z"] == [0.0, 0.0]
 
 
@@ -366,7 +368,7 @@ def test_compare_labels_are_made_distinct_for_one_method():
     rows = [{"method_label": "Ours", "checkpoint": "/x/runs/a/checkpoints/last.pt", "iteration": 816},
             {"method_label": "Ours", "checkpoint": "/x/checkpoints/dynawm.pt", "iteration": 600},
             {"method_label": "CTS", "checkpoint": "/x/checkpoints/cts.pt", "iteration": 600}]
-    got = [r["method_label"] for r in ev.distinct_labels(rows)]
+    got = [r["method_label"] for r in report.distinct_labels(rows)]
     assert got == ["Ours [0: a @ 816]", "Ours [1: dynawm @ 600]", "CTS"]
     assert rows[0]["method_label"] == "Ours"      # the inputs are not changed
 
@@ -450,7 +452,7 @@ def test_evaluation_envs_have_no_stall_termination():
     # past it must not end its episode as a fall (README "Correction")
     agent, ckpt, c = shipped_one_thread("dynawm-hop.pt")
     assert c["termination"]["stall_time_s"] == 3.0
-    env = ev.make_env(ev.scene_env_cfg(c, [ev._lane(0.32, 0.12, 6)], 0.5, 5.0), 2, 0, ckpt)
+    env = ev.make_env(ev.scene_env_cfg(c, [report._lane(0.32, 0.12, 6)], 0.5, 5.0), 2, 0, ckpt)
     assert env.cfg["termination"]["stall_time_s"] == 0.0
     obs = env.reset()
     env.stall_timer[:] = 10.0
@@ -470,9 +472,9 @@ def test_shipped_hop_student_climbs_the_table_ii_flights(name):
     # proprioception) climb 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
     # dynawm.pt's student reaches no 12 cm flight (README "Stairs")
     agent, ckpt, env_cfg = shipped_one_thread(name)
-    lanes = [ev._lane(0.32, 0.12, 10), ev._lane(0.32, 0.16, 10)]
+    lanes = [report._lane(0.32, 0.12, 10), report._lane(0.32, 0.16, 10)]
     out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
-    assert list(out["outcome"]) == [ev.OUTCOME_SUCCESS] * 4, out["outcome"]
+    assert list(out["outcome"]) == [metrics.OUTCOME_SUCCESS] * 4, out["outcome"]
 
 
 @pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
