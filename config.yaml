@@ -158,8 +158,8 @@ algorithm:
   lr_student: 1.0e-3          # β (Alg. 1): student encoder + predictor step
   student_epochs: 3           # Alg. 1 second inner loop, over the student samples D^s (paper profile: 5)
   student_minibatches: 4      # minibatches per student epoch
-  tau: 0.99                   # τ of the momentum target EMA (eq. 8), paper range [0.9, 0.99]
-  lambda_mse: 1.0             # λ, weight of L_mse (eq. 10) in L_moment + λ·L_mse (paper gives no value)
+  tau: 0.99                   # τ of the momentum target EMA (eq. 7), paper range [0.9, 0.99]
+  lambda_mse: 1.0             # λ, weight of L_mse (eq. 9) in L_moment + λ·L_mse (paper gives no value)
   hop_bc_coef: 0.0            # not in the paper (0 = the paper): weight of L_hop_bc, the mean squared gap between the
                               # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
                               # stairs-up rows, a step of its own optimizer after each PPO step (README "Choices ... (training)")
@@ -178,7 +178,7 @@ policy:
   activation: relu            # encoders, actor, critic, predictor. CTS uses elu (profile `paper`); relu is
                               # 10% faster on CPU, where elu's exp is the largest non-matmul cost (bench_train.md)
   latent_dim: 32              # size of zᵗ, zˢ (CTS)
-  normalize_latent: true      # L2-normalize zᵗ and zˢ (CTS re-implementations)
+  normalize_latent: true      # L2-normalize zᵗ and zˢ; not in the paper (CTS re-implementations)
   teacher_encoder: [128, 64]  # E_θᵗ hidden widths, s_t -> zᵗ
   student_encoder: [128, 64]  # E_θˢ hidden widths, o_{t:t-H} (flattened) -> zˢ; E_θ̂ˢ is a copy
   actor: [128, 64, 32]        # hidden widths of the actor on [z, o_t]

@@ -1,21 +1,23 @@
 """DynaWM: concurrent teacher-student PPO with a world-model regularizer and a momentum target encoder.
 
 Reads top to bottom as the paper's Algorithm 1 (dynawm.tex §III): `DynaWM.collect` fills one rollout buffer for
-both groups (robot i is a student if i % 4 == 0, the paper's 3000/1000 split), `DynaWM.update` runs
-GAE (line 6), the epoch loop of world-model (eq. 5), PPO (eq. 2) and value (eq. 3) steps (lines 7-13), and
-the student epochs with L_moment (eq. 9) + λ·L_mse (eq. 10) and the EMA of eq. 8 (lines 14-18).
-Naming: b_ = whole rollout buffer, mb_ = one minibatch; θᵗ teacher encoder, θˢ student encoder,
-θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
-Paper contradictions and the choices made are listed in README.md ("Choices ... (training)").
+both groups (the student group is the first ceil(N / student_every) robots, one block: the paper's 3000/1000 split
+at student_every 4); `DynaWM.update` takes the teachers' rows D^t and the students' rows D^s from it, runs GAE
+(line 6), the epochs of world-model (eq. 5), PPO (eq. 2) and value (eq. 3) steps (lines 7-13), and the student
+epochs of L_moment (eq. 8) + λ·L_mse (eq. 9) with the EMA of eq. 7 (lines 14-18), one method per step.
+The baselines (§IV-B) are Agent variants: the networks they have and what PPO's encoder and the critic see;
+collect and update take no branch of their own for them.
+Not in the paper: the reference-hop aids, `HopAids` at the end of the file, idle at the defaults.
+Naming: D_t / D_s = one group's rows of the whole rollout (CleanRL's b_), mb_ = one minibatch; θᵗ teacher encoder,
+θˢ student encoder, θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
+Checkpoint files: checkpoint.py. Paper contradictions and the choices made: README.md ("Choices ... (training)").
 """
 import copy
-import hashlib
 import math
-import os
-import pickle
 import time
-import zipfile
 from collections import defaultdict
+from dataclasses import dataclass, fields
+from typing import Optional
 
 import numpy as np
 import torch
@@ -25,7 +27,6 @@ import torch.nn.functional as F
 from networks import Actor, Critic, Encoder, RunningNorm, WorldModel, mlp, WORLD_MODELS
 
 METHODS = ("dynawm", "cts", "rma", "robust")
-FORMAT_VERSION = 1
 NETWORKS = ("obs_norm", "priv_norm", "teacher_encoder", "student_encoder", "target_encoder", "predictor",
             "world_model", "actor", "critic")
 
@@ -64,8 +65,10 @@ def variant_name(cfg: dict) -> str:
 class Agent(nn.Module):
     """Every network of one variant plus the observation normalizers (API used by evaluate.py).
 
-    Public methods take raw env observations and normalize inside. Networks a variant lacks are None:
-    rma has no student encoder, robust no teacher encoder (its history encoder is trained by PPO).
+    A variant is the networks it has (None where it lacks one) and what PPO's encoder and the critic see:
+    dynawm has them all (w/o WM: no ω; w/o MT: no θ̂ˢ, ξ), cts is dynawm without ω, θ̂ˢ and ξ, rma has no student
+    encoder, and robust no privileged input: no teacher encoder, its history encoder is trained by PPO and its critic
+    sees the history. Public methods take raw env observations and normalize inside.
     """
 
     def __init__(self, cfg: dict, num_obs: int, num_privileged: int, history_len: int, num_actions: int):
@@ -73,12 +76,14 @@ class Agent(nn.Module):
         pol, alg = cfg["policy"], cfg["algorithm"]
         self.method, self.wm_kind, self.momentum = resolve_variant(alg)
         self.num_obs, self.num_privileged, self.history_len = num_obs, num_privileged, history_len
+        # not in the paper (a choice, policy.normalize_latent): L2-normalized zᵗ and zˢ, as in CTS re-implementations
         act, lat, unit = pol["activation"], pol["latent_dim"], pol["normalize_latent"]
         self.latent_dim = lat
+        self.ppo_on_history = self.method == "robust"        # PPO's encoder and the critic see o_{t:t-H}, not s_t
         self.obs_norm = RunningNorm(num_obs, pol["obs_clip"])
-        self.priv_norm = RunningNorm(num_privileged, pol["obs_clip"]) if self.method != "robust" else None
+        self.priv_norm = RunningNorm(num_privileged, pol["obs_clip"]) if not self.ppo_on_history else None
         self.teacher_encoder = (Encoder(num_privileged, pol["teacher_encoder"], lat, act, unit)
-                                if self.method != "robust" else None)                            # E_θᵗ
+                                if not self.ppo_on_history else None)                             # E_θᵗ
         self.student_encoder = (Encoder(num_obs * history_len, pol["student_encoder"], lat, act, unit)
                                 if self.method != "rma" else None)                               # E_θˢ
         self.target_encoder = self.predictor = None
@@ -92,7 +97,7 @@ class Agent(nn.Module):
             self.world_model = WorldModel(self.wm_kind, wm_in, num_privileged,
                                           pol["world_model"]["width"], pol["world_model"]["num_blocks"])
         self.actor = Actor(lat, num_obs, pol["actor"], num_actions, act, pol["init_std"])         # θ, std
-        critic_in = num_obs * history_len if self.method == "robust" else num_privileged
+        critic_in = num_obs * history_len if self.ppo_on_history else num_privileged
         self.critic = Critic(critic_in, pol["critic"], act)                                       # φ
 
     @property
@@ -104,14 +109,26 @@ class Agent(nn.Module):
         """{name: module} of every network this variant has (checkpoint keys)."""
         return {n: getattr(self, n) for n in NETWORKS if getattr(self, n) is not None}
 
-    # --- inputs already normalized (training code) ---
+    # --- the variant's PPO inputs, already normalized (training code): s_n = s_t, h_n = o_{t:t-H} ---
+    @property
+    def policy_encoder(self) -> nn.Module:
+        """The encoder that PPO trains: E_θᵗ (robust: the proprioceptive history encoder)."""
+        return self.student_encoder if self.ppo_on_history else self.teacher_encoder
+
     def policy_latent(self, s_n: torch.Tensor, h_n: torch.Tensor) -> torch.Tensor:
         """The latent that PPO trains: E_θᵗ(s) (robust: the proprioceptive history encoder)."""
-        return self.student_encoder(h_n) if self.method == "robust" else self.teacher_encoder(s_n)
+        return self.policy_encoder(h_n if self.ppo_on_history else s_n)
 
     def value(self, s_n: torch.Tensor, h_n: torch.Tensor) -> torch.Tensor:
         """V_φ on privileged s_t (robust: on the proprioceptive history)."""
-        return self.critic(h_n if self.method == "robust" else s_n)
+        return self.critic(h_n if self.ppo_on_history else s_n)
+
+    def final_value(self, final_privileged: torch.Tensor, h_n: torch.Tensor) -> torch.Tensor:
+        """V_φ of final states from the raw s_final (robust: the history h_n shifted by one step, with the clean
+        final o, the first num_obs entries of s_final)."""
+        if self.ppo_on_history:
+            return self.critic(torch.cat([h_n[:, 1:], self.obs_norm(final_privileged[:, None, :self.num_obs])], dim=1))
+        return self.critic(self.priv_norm(final_privileged))
 
     # --- raw env inputs (contract API) ---
     def teacher_latent(self, privileged: torch.Tensor) -> torch.Tensor:
@@ -143,6 +160,15 @@ def gaussian_log_prob(a: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
     return (-0.5 * ((a - mean) / log_std.exp()).square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
+@torch.no_grad()
+def gaussian_kl(old_mean, old_log_std, mean, log_std) -> float:
+    """KL(π_old ‖ π) of diagonal Gaussians, summed over action dims and averaged over the rows: the measure of the
+    adaptive α_ppo (rsl_rl / CTS, DynaWM._adapt_lr)."""
+    old_std, std = old_log_std.exp(), log_std.exp()
+    return (log_std - old_log_std + (old_std.square() + (old_mean - mean).square())
+            / (2 * std.square()) - 0.5).sum(-1).mean().item()
+
+
 def compute_gae(rewards, values, dones, timeout_values, last_values, gamma: float, lam: float):
     """GAE (Alg. 1 line 6) over (T, N) tensors; returns (Â, R̂ = Â + V).
 
@@ -171,12 +197,12 @@ def ppo_clip_loss(log_prob, old_log_prob, adv, clip_eps: float) -> torch.Tensor:
 
 
 def l_moment(p: torch.Tensor, z_hat: torch.Tensor) -> torch.Tensor:
-    """Eq. 9: ‖q_ξ(zˢ)/‖q_ξ(zˢ)‖₂ − ẑˢ/‖ẑˢ‖₂‖₂², averaged over the batch (= 2 − 2·cos)."""
+    """Eq. 8: ‖q_ξ(zˢ)/‖q_ξ(zˢ)‖₂ − ẑˢ/‖ẑˢ‖₂‖₂², averaged over the batch (= 2 − 2·cos)."""
     return (F.normalize(p, dim=-1) - F.normalize(z_hat, dim=-1)).square().sum(-1).mean()
 
 
 def l_mse(z_s: torch.Tensor, z_t: torch.Tensor) -> torch.Tensor:
-    """Eq. 10: ‖zˢ − zᵗ‖₂², averaged over the batch (z_t must come detached)."""
+    """Eq. 9: ‖zˢ − zᵗ‖₂², averaged over the batch (z_t must come detached)."""
     return (z_s - z_t).square().sum(-1).mean()
 
 
@@ -207,55 +233,24 @@ def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
     return out
 
 
-def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """Mean of (mean - ref)^2 over the entries where the reference is defined (not NaN); 0 where none is.
-    Not in the paper: a behaviour-cloning pull toward env.hop_ref_actions (algorithm.hop_bc_coef)."""
-    valid = ~torch.isnan(ref)
-    gap = torch.where(valid, mean - torch.nan_to_num(ref), torch.zeros_like(mean))
-    return gap.square().sum() / valid.sum().clamp(min=1)
-
-
-def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor) -> torch.Tensor:
-    """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
-    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor
-    weighs it): holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs
-    in the hop and nothing else (README "Choices ... (training)")."""
-    free = torch.isnan(ref)
-    gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
-    return gap.square().sum() / free.sum().clamp(min=1)
-
-
-def hop_mix_weight(alg: dict, iteration: int) -> float:
-    """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
-    hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
-    absolute, so a resumed run continues the schedule where it stood."""
-    beta0, span = alg["hop_mix"], alg["hop_mix_iterations"]
-    if not (isinstance(span, (list, tuple)) and len(span) == 2):
-        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
-    start, end = span
-    if isinstance(beta0, bool) or not isinstance(beta0, (int, float)) or not 0.0 <= beta0 <= 1.0:
-        raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
-    if start > end:
-        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")
-    if beta0 == 0.0 or iteration >= end:
-        return 0.0
-    if iteration <= start:
-        return beta0
-    return beta0 * (end - iteration) / (end - start)
-
-
 @torch.no_grad()
 def ema_update(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """Eq. 8: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (Alg. 1 prints "(1 − τθˢ)"; eq. 8 is the intended form)."""
+    """Eq. 7: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (Alg. 1 prints "(1 − τθˢ)"; eq. 7 is the intended form)."""
     for p_hat, p in zip(target.parameters(), online.parameters()):
         p_hat.copy_(tau * p_hat + (1.0 - tau) * p)
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Rollout storage: both groups in one buffer, (T, N, ...) tensors, inputs stored normalized
+# Rollout storage: both groups in one buffer, (T, N, ...) tensors, inputs stored normalized; D^t and D^s are
+# its teachers' and its students' rows
 # ---------------------------------------------------------------------------------------------------------
+def take(x: Optional[torch.Tensor], idx) -> Optional[torch.Tensor]:
+    """x[idx], or None where the variant keeps no x."""
+    return None if x is None else x[idx]
+
+
 class Rollout:
-    """One iteration of experience for all robots; `is_student` (N,) is the group mask."""
+    """One iteration of experience for all robots (DynaWM.is_student is the group mask)."""
 
     def __init__(self, agent: Agent, num_steps: int, num_envs: int, num_actions: int, device):
         T, N = num_steps, num_envs
@@ -270,14 +265,75 @@ class Rollout:
         self.timeout_values = z(T, N)                # V(s_final) at time-out steps, else 0
         self.last_values = z(N)
         self.log_std = z(num_actions)                # std is state independent and fixed during collection
-        self.ref_actions = None                      # (T, N, A) reference-hop actions, NaN where none (hop_bc_coef)
+        self.ref_actions = None                      # not in the paper: (T, N, A) reference actions of HopAids
         self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
+
+    def group(self, robots: torch.Tensor, adv: torch.Tensor, returns: torch.Tensor) -> "Group":
+        """The rows of `robots` (indices), flattened time-major to (T·n, ...), with their Â and R̂."""
+        rows = lambda x: None if x is None else x[:, robots].flatten(0, 1)
+        return Group(obs=rows(self.obs), hist=rows(self.hist), priv=rows(self.priv), next_priv=rows(self.next_priv),
+                     wm_valid=None if self.wm_valid is None else rows(self.wm_valid) > 0,
+                     actions=rows(self.actions), mean=rows(self.mean), log_prob=rows(self.log_prob),
+                     adv=rows(adv), returns=rows(returns), ref_actions=rows(self.ref_actions))
+
+
+@dataclass(eq=False)
+class Group:
+    """One group's rows of the rollout, (rows, ...) tensors: D^t (the teachers') or D^s (the students', Alg. 1
+    line 2). A field is None where the variant keeps no such input; group[idx] holds the rows idx of every field."""
+    obs: torch.Tensor = None                   # o_t, normalized
+    hist: Optional[torch.Tensor] = None        # o_{t:t-H} (rma: None)
+    priv: Optional[torch.Tensor] = None        # s_t (robust: None)
+    next_priv: Optional[torch.Tensor] = None   # s_{t+1} (with a world model)
+    wm_valid: Optional[torch.Tensor] = None    # bool: s_{t+1} is real (False after an unstable simulation)
+    actions: torch.Tensor = None
+    mean: torch.Tensor = None                  # π_old's mean
+    log_prob: torch.Tensor = None              # log π_old(a_t)
+    adv: torch.Tensor = None                   # Â_t, normalized over both groups
+    returns: torch.Tensor = None               # R̂_t
+    z_s: Optional[torch.Tensor] = None         # D^s: zˢ for L^{ppo,s}, detached
+    z_t: Optional[torch.Tensor] = None         # D^s: zᵗ, the target of L_mse, detached
+    ref_actions: Optional[torch.Tensor] = None     # not in the paper: HopAids' reference actions
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+    def __getitem__(self, idx) -> "Group":
+        return Group(**{f.name: take(getattr(self, f.name), idx) for f in fields(self)})
+
+
+def minibatches(M: int, *groups: Group) -> list:
+    """M random minibatches of the groups (Alg. 1 lines 7 and 14): the i-th of M pieces of each group's shuffled
+    rows, so that every row of every group is in exactly one minibatch (pieces differ by at most one row; a group
+    with fewer than M rows sits out some minibatches, and one without any row is left out)."""
+    pieces = [[g[i] for i in torch.randperm(len(g), device=g.obs.device).tensor_split(M)] for g in groups]
+    return [mb for mb in zip(*pieces) if any(len(g) for g in mb)]
+
+
+def both(mb_t: Group, mb_s: Group, name: str) -> Optional[torch.Tensor]:
+    """Field `name` of a minibatch's teacher rows, then its student rows (one pass of a network over both groups)."""
+    x_t, x_s = getattr(mb_t, name), getattr(mb_s, name)
+    return None if x_t is None else torch.cat([x_t, x_s])
+
+
+class LossLog(defaultdict):
+    """{log tag: [one value per step]} over an update (rsl_rl style: each loss its own tag)."""
+
+    def __init__(self):
+        super().__init__(list)
+
+    def add(self, losses: dict) -> None:
+        for tag, value in losses.items():
+            self[tag].append(value)
+
+    def means(self) -> dict:
+        return {tag: float(np.mean(v)) for tag, v in self.items()}
 
 
 class DynaWM:
-    """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std),
-    'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ), and, not in the paper, 'hop_bc'
-    (lr_hop_bc: θᵗ, θ, std; θ, std with hop_bc_actor_only) when algorithm.hop_bc_coef > 0."""
+    """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std; robust: its history
+    encoder, θ, std), 'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ), and, not in the paper,
+    'hop_bc' (HopAids' imitation step, when algorithm.hop_bc_coef > 0)."""
 
     def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
         self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)
@@ -289,8 +345,7 @@ class DynaWM:
         self.is_student = torch.arange(num_envs, device=self.device) < num_students
         self.env_teacher = (~self.is_student).nonzero().squeeze(1)
         self.env_student = self.is_student.nonzero().squeeze(1)
-        ppo_enc = agent.student_encoder if agent.method == "robust" else agent.teacher_encoder
-        self.params = {"ppo": [*ppo_enc.parameters(), *agent.actor.parameters()],
+        self.params = {"ppo": [*agent.policy_encoder.parameters(), *agent.actor.parameters()],
                        "value": list(agent.critic.parameters())}
         lrs = {"ppo": alg["lr_ppo"], "value": alg["lr_ppo"]}
         if agent.world_model is not None:
@@ -299,11 +354,9 @@ class DynaWM:
             self.params["student"] = [*agent.student_encoder.parameters(),
                                       *(agent.predictor.parameters() if agent.momentum else [])]
             lrs["student"] = alg["lr_student"]
-        if alg["hop_bc_coef"]:          # not in the paper: reference-hop imitation, the PPO step's networks
-            # (hop_bc_actor_only: the actor θ and std alone, so that θᵗ, and with it the critic's input and the
-            # students' target zᵗ, stays with the paper's losses)
-            self.params["hop_bc"] = list(agent.actor.parameters() if alg["hop_bc_actor_only"] else self.params["ppo"])
-            lrs["hop_bc"] = alg["lr_hop_bc"]
+        self.aids = HopAids(agent, alg, self._step)      # not in the paper; idle at the defaults (the paper)
+        if self.aids.imitates:
+            self.params["hop_bc"], lrs["hop_bc"] = self.aids.imitation_params(self.params["ppo"]), alg["lr_hop_bc"]
         # fused Adam: one kernel per step instead of a loop over tensors (4x faster on CPU for these nets)
         self.optimizers = {k: torch.optim.Adam(p, lr=lrs[k], fused=True) for k, p in self.params.items()
                            if k != "wm"}
@@ -315,13 +368,31 @@ class DynaWM:
     def _to(self, x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x, device=self.device)
 
+    # ---- collection ----
+    def _inputs(self, obs: dict, update_stats: bool) -> tuple:
+        """(o_n, s_n, h_n): the normalized o_t, s_t and o_{t:t-H} of an env observation dict; None where the variant
+        has no network for them (robust: no s_t, rma: no history). update_stats first merges the raw o_t and s_t
+        into the normalizer stats (rsl_rl style)."""
+        ag = self.agent
+        o = self._to(obs["obs"])
+        if update_stats:
+            ag.obs_norm.update(o)
+        o_n, s_n, h_n = ag.obs_norm(o), None, None
+        if ag.student_encoder is not None:
+            h_n = ag.obs_norm(self._to(obs["obs_history"]))
+        if ag.priv_norm is not None:
+            s = self._to(obs["privileged"])
+            if update_stats:
+                ag.priv_norm.update(s)
+            s_n = ag.priv_norm(s)
+        return o_n, s_n, h_n
+
     @torch.no_grad()
     def _act_mean(self, o_n, s_n, h_n) -> torch.Tensor:
         """Mean actions: teachers actor(E_θᵗ(s), o), students actor(E_θˢ(o_hist).detach(), o)."""
         ag, t, s = self.agent, self.env_teacher, self.env_student
         mean = torch.empty(o_n.shape[0], ag.actor.log_std.numel(), device=self.device)
-        mean[t] = ag.actor(ag.policy_latent(s_n[t] if s_n is not None else None,
-                                            h_n[t] if h_n is not None else None), o_n[t])
+        mean[t] = ag.actor(ag.policy_latent(take(s_n, t), take(h_n, t)), o_n[t])
         if s.numel():
             mean[s] = ag.actor(ag.student_encoder(h_n[s]), o_n[s])
         return mean
@@ -332,26 +403,15 @@ class DynaWM:
 
         Normalizer stats are updated with each step's raw o_t and s_t before normalizing (rsl_rl style).
         on_step(obs, reward, done, info) is called after each env.step (episode bookkeeping in train.py).
-        mix (not in the paper, hop_mix_weight): where env.hop_ref_actions is defined the robot executes
-        (1 - mix)·a_t + mix·a_ref, a part of the environment for PPO: the buffer keeps the policy's own a_t.
+        mix: not in the paper, the weight of HopAids' action mix (hop_mix_weight; 0, the paper, mixes nothing).
         """
-        ag, T, N = self.agent, self.alg["num_steps"], env.num_envs
-        buf = buf or Rollout(ag, T, N, env.num_actions, self.device)
-        if self.alg["hop_bc_coef"] and buf.ref_actions is None:
-            buf.ref_actions = torch.full((T, N, env.num_actions), float("nan"), device=self.device)
+        ag, T = self.agent, self.alg["num_steps"]
+        buf = buf or Rollout(ag, T, env.num_envs, env.num_actions, self.device)
         log_std = ag.actor.log_std.detach()
         buf.log_std.copy_(log_std)
         buf.timeout_values.zero_()                       # only time-out entries are written below
         for t in range(T):
-            o = self._to(obs["obs"])
-            ag.obs_norm.update(o)
-            o_n, s_n, h_n = ag.obs_norm(o), None, None
-            if ag.student_encoder is not None:           # rma has no use for the history
-                h_n = ag.obs_norm(self._to(obs["obs_history"]))
-            if ag.priv_norm is not None:                 # robust has no privileged input
-                s = self._to(obs["privileged"])
-                ag.priv_norm.update(s)
-                s_n = ag.priv_norm(s)
+            o_n, s_n, h_n = self._inputs(obs, update_stats=True)
             mean = self._act_mean(o_n, s_n, h_n)
             action = mean + log_std.exp() * torch.randn_like(mean)
             buf.obs[t], buf.mean[t], buf.actions[t] = o_n, mean, action
@@ -362,10 +422,7 @@ class DynaWM:
             if buf.priv is not None:
                 buf.priv[t] = s_n
             buf.terrain_label[t] = env.terrain_label
-            ref = self._to(env.hop_ref_actions()).float() if buf.ref_actions is not None or mix else None
-            if buf.ref_actions is not None:              # the reference for the state this action is taken in
-                buf.ref_actions[t] = ref
-            executed = action if not mix else torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
+            executed = self.aids.execute(env, buf, t, action, mix)    # not in the paper (HopAids); idle: `action`
             obs, reward, done, info = env.step(executed.cpu().numpy())
             buf.rewards[t], buf.dones[t] = self._to(reward), self._to(done).float()
             final = self._to(info["final_privileged"])
@@ -374,19 +431,110 @@ class DynaWM:
                 buf.wm_valid[t] = self._to(~info["unstable"]).float()
             timeout = self._to(info["time_outs"])
             if timeout.any():                            # bootstrap time-outs with V(final state)
-                idx = timeout.nonzero().squeeze(1)
-                fin = final[idx]
-                fin_hist = None
-                if ag.method == "robust":                # final history = shifted history + clean final o
-                    fin_hist = torch.cat([h_n[idx, 1:], ag.obs_norm(fin[:, None, :ag.num_obs])], dim=1)
-                buf.timeout_values[t, idx] = ag.value(ag.priv_norm(fin) if ag.priv_norm is not None else None,
-                                                      fin_hist)
+                i = timeout.nonzero().squeeze(1)
+                buf.timeout_values[t, i] = ag.final_value(final[i], take(h_n, i))
             if on_step is not None:
                 on_step(obs, reward, done, info)
-        s_n = ag.priv_norm(self._to(obs["privileged"])) if ag.priv_norm is not None else None
-        h_n = ag.obs_norm(self._to(obs["obs_history"])) if ag.method == "robust" else None
+        _, s_n, h_n = self._inputs(obs, update_stats=False)
         buf.last_values.copy_(ag.value(s_n, h_n))
         return buf, obs
+
+    # ---- update: Algorithm 1 lines 6-18 ----
+    def update(self, buf: Rollout) -> dict:
+        """Algorithm 1 lines 6-18 on one rollout; returns {log tag: mean over the update's steps}, rates after it."""
+        alg, logs = self.alg, LossLog()
+        # lines 2, 6: D^t and D^s, the teachers' and the students' rows, with R̂_t and Â_t from GAE
+        D_t, D_s = self.datasets(buf)
+
+        # lines 7-13: for each epoch and minibatch (1/M of D^t beside 1/M of D^s)
+        for epoch in range(alg["num_epochs"]):
+            for mb_t, mb_s in minibatches(alg["num_minibatches"], D_t, D_s):
+                logs.add(self.world_model_step(mb_t, mb_s))        # lines 8-9: ϖ = (θᵗ, ω) on L_pred (eq. 5)
+                logs.add(self.ppo_step(mb_t, mb_s, buf.log_std))   # lines 10-11: ϑ = (θᵗ, θ) on L^{ppo,t} + L^{ppo,s}
+                logs.add(self.value_step(mb_t, mb_s))              # line 12: φ on L^value (eq. 3)
+                logs.add(self.aids.imitation_step(mb_t))           # not in the paper (HopAids); idle: nothing
+
+        # lines 14-18: student epochs on D^s (rma and robust have no student group)
+        if len(D_s):
+            D_s.z_t = self.teacher_targets(D_s)                    # zᵗ for L_mse, detached: θᵗ is fixed from here
+            for epoch in range(alg["student_epochs"]):
+                for (mb_s,) in minibatches(alg["student_minibatches"], D_s):
+                    logs.add(self.student_step(mb_s))              # line 16: θˢ, ξ on L_moment + λ·L_mse (eqs. 8-9)
+                    self.target_step()                             # line 17: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (eq. 7)
+        return {**logs.means(), **self.rates()}
+
+    def datasets(self, buf: Rollout) -> tuple:
+        """(D^t, D^s): the teachers' and the students' rows of the rollout with R̂_t and Â_t from GAE (line 6; Â
+        normalized over both groups together, CTS). D^s also holds zˢ for L^{ppo,s}, detached (θˢ is fixed until
+        line 14)."""
+        adv, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.timeout_values, buf.last_values,
+                                   self.alg["gamma"], self.alg["gae_lambda"])
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        D_t, D_s = buf.group(self.env_teacher, adv, returns), buf.group(self.env_student, adv, returns)
+        with torch.no_grad():
+            D_s.z_s = (self.agent.student_encoder(D_s.hist) if len(D_s)
+                       else D_s.obs.new_zeros(0, self.agent.latent_dim))
+        return D_t, D_s
+
+    def world_model_step(self, mb_t: Group, mb_s: Group) -> dict:
+        """Lines 8-9: ϖ = (θᵗ, ω) ← ϖ − α_wm ∇L_pred (eq. 5), on both groups' transitions. The actor-critic is fixed:
+        only θᵗ and ω are in the 'wm' optimizer (θᵗ's rate is min(α_wm, α_ppo), see _adapt_lr). No world model
+        (w/o WM, cts, rma, robust): nothing."""
+        if self.agent.world_model is None:
+            return {}
+        mb_priv, mb_actions, mb_next_priv, mb_valid = (both(mb_t, mb_s, name) for name in
+                                                       ("priv", "actions", "next_priv", "wm_valid"))
+        L_pred = loss_pred(self.agent, mb_priv, mb_actions, mb_next_priv, mb_valid)
+        self._step("wm", "loss_pred", L_pred)
+        return {"loss_pred": L_pred.item()}
+
+    def ppo_step(self, mb_t: Group, mb_s: Group, old_log_std: torch.Tensor) -> dict:
+        """Lines 10-11: ϑ = (θᵗ, θ) ← ϑ − α_ppo ∇(L^{ppo,t} + L^{ppo,s} − entropy bonus) (eq. 2), each group's term
+        averaged over its own rows (a group with no rows in this minibatch adds none); students act on the detached
+        zˢ. α_ppo first follows this minibatch's KL (_adapt_lr)."""
+        ag, alg = self.agent, self.alg
+        log_std = ag.actor.log_std
+        mb_z = torch.cat([ag.policy_latent(mb_t.priv, mb_t.hist), mb_s.z_s])      # zᵗ of D^t, zˢ of D^s
+        mb_mean = ag.actor(mb_z, both(mb_t, mb_s, "obs"))
+        log_prob = gaussian_log_prob(both(mb_t, mb_s, "actions"), mb_mean, log_std).split([len(mb_t), len(mb_s)])
+        L_ppo = {tag: ppo_clip_loss(lp, mb.log_prob, mb.adv, alg["clip_eps"])
+                 for tag, lp, mb in (("loss_ppo_t", log_prob[0], mb_t), ("loss_ppo_s", log_prob[1], mb_s)) if len(mb)}
+        entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
+        kl = gaussian_kl(both(mb_t, mb_s, "mean"), old_log_std, mb_mean, log_std)
+        self._adapt_lr(kl)
+        self._step("ppo", "loss_ppo", sum(L_ppo.values()) - alg["entropy_coef"] * entropy)
+        return {**{tag: L.item() for tag, L in L_ppo.items()}, "entropy": entropy.item(), "approx_kl": kl}
+
+    def value_step(self, mb_t: Group, mb_s: Group) -> dict:
+        """Line 12: φ ← φ − α_ppo ∇L^value (eq. 3), on both groups (README choices)."""
+        mb_value = self.agent.value(both(mb_t, mb_s, "priv"), both(mb_t, mb_s, "hist"))
+        L_value = (mb_value - both(mb_t, mb_s, "returns")).square().mean()
+        self._step("value", "loss_value", L_value)
+        return {"loss_value": L_value.item()}
+
+    @torch.no_grad()
+    def teacher_targets(self, D_s: Group) -> torch.Tensor:
+        """zᵗ = E_θᵗ(s_t) of every student row, the target of L_mse, detached: θᵗ is fixed from line 14 on."""
+        return self.agent.teacher_encoder(D_s.priv)
+
+    def student_step(self, mb_s: Group) -> dict:
+        """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone)."""
+        losses = loss_student(self.agent, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
+        self._step("student", "loss_student", losses["loss_student"])
+        return {tag: L.item() for tag, L in losses.items()}
+
+    def target_step(self) -> None:
+        """Line 17: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (eq. 7); no momentum target (w/o MT, cts): nothing."""
+        if self.agent.target_encoder is not None:
+            ema_update(self.agent.target_encoder, self.agent.student_encoder, self.alg["tau"])
+
+    def rates(self) -> dict:
+        """The adaptive learning rates and the action std after an update (logged beside the losses)."""
+        out = {"lr_ppo": self.optimizers["ppo"].param_groups[0]["lr"]}
+        if "wm" in self.optimizers:
+            out["lr_wm_teacher_encoder"] = self.optimizers["wm"].param_groups[0]["lr"]
+        out["action_std"] = self.agent.actor.log_std.exp().mean().item()
+        return out
 
     def _step(self, name: str, tag: str, loss: torch.Tensor) -> None:
         """One gradient step of optimizer `name`; stops on a NaN/inf loss before touching any weight."""
@@ -397,23 +545,6 @@ class DynaWM:
         loss.backward()
         nn.utils.clip_grad_norm_(self.params[name], self.alg["max_grad_norm"])
         opt.step()
-
-    def _hop_bc_step(self, mb_priv_t, mb_hist, mb_obs_t, mb_ref_t, mb_mean_old_t, logs) -> None:
-        """Not in the paper (hop_bc_coef > 0): imitate the reference hop where it is defined, a step of its own
-        optimizer at a fixed rate, so that the KL schedule of the PPO step does not brake it; with hop_bc_anchor,
-        every other entry is held at the rollout's mean (pre-update). Teacher rows only: the teacher sees the riser
-        in its height scan; a student's zˢ does not show the distance to it, and imitating there pulled the actor
-        into the crouch everywhere (every robot fell in 0.4 s)."""
-        ag, alg = self.agent, self.alg
-        mean = ag.actor(ag.policy_latent(mb_priv_t, mb_hist), mb_obs_t)
-        L_hop_bc = hop_bc_loss(mean, mb_ref_t)
-        L_imitate = L_hop_bc
-        if alg["hop_bc_anchor"]:
-            L_hop_anchor = hop_anchor_loss(mean, mb_ref_t, mb_mean_old_t)
-            L_imitate = L_imitate + alg["hop_bc_anchor"] * L_hop_anchor
-            logs["loss_hop_anchor"].append(L_hop_anchor.item())
-        self._step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
-        logs["loss_hop_bc"].append(L_hop_bc.item())
 
     def _adapt_lr(self, kl: float) -> None:
         """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps.
@@ -437,245 +568,10 @@ class DynaWM:
         if "wm" in self.optimizers:
             self.optimizers["wm"].param_groups[0]["lr"] = min(self.alg["lr_wm"], lr)
 
-    def update(self, buf: Rollout) -> dict:
-        """Algorithm 1 lines 6-18 on one rollout; returns {log tag: mean value over the minibatches}."""
-        ag, alg = self.agent, self.alg
-        logs = defaultdict(list)
-
-        # ---- Alg. 1 line 6: compute R̂_t and Â_t using GAE ----
-        b_adv, b_returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.timeout_values,
-                                       buf.last_values, alg["gamma"], alg["gae_lambda"])
-        T, N = buf.rewards.shape
-        flat = lambda x: None if x is None else x.reshape(T * N, *x.shape[2:])
-        b_obs, b_hist, b_priv, b_next_priv = flat(buf.obs), flat(buf.hist), flat(buf.priv), flat(buf.next_priv)
-        b_actions, b_mean, b_log_prob = flat(buf.actions), flat(buf.mean), flat(buf.log_prob)
-        b_ref = flat(buf.ref_actions)
-        b_returns, b_adv = flat(b_returns), flat(b_adv)
-        b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)        # joint normalization of both groups (CTS)
-        # s_{t+1} is final_privileged, the real successor also where the episode ended (fall, time-out);
-        # only an unstable simulation has none
-        b_wm_valid = None if buf.wm_valid is None else flat(buf.wm_valid) > 0
-        b_is_student = self.is_student.repeat(T)                     # group mask, row t*N + i
-        b_idx_t, b_idx_s = (~b_is_student).nonzero().squeeze(1), b_is_student.nonzero().squeeze(1)
-        b_zs = None
-        if b_idx_s.numel():                                          # zˢ for L^{ppo,s}: θˢ is fixed until line 14
-            with torch.no_grad():
-                b_zs = torch.zeros(T * N, ag.latent_dim, device=self.device)
-                b_zs[b_idx_s] = ag.student_encoder(b_hist[b_idx_s])
-
-        # ---- Alg. 1 lines 7-13: for each epoch and minibatch ----
-        M = alg["num_minibatches"]
-        for epoch in range(alg["num_epochs"]):
-            perm_t = b_idx_t[torch.randperm(b_idx_t.numel(), device=self.device)].chunk(M)
-            perm_s = b_idx_s[torch.randperm(b_idx_s.numel(), device=self.device)].chunk(M) if b_zs is not None \
-                else [b_idx_s] * M
-            for mb_t, mb_s in zip(perm_t, perm_s):
-                mb, n_t = torch.cat([mb_t, mb_s]), mb_t.numel()      # teacher rows first, then student rows
-                mb_obs, mb_actions, mb_adv, mb_log_prob = b_obs[mb], b_actions[mb], b_adv[mb], b_log_prob[mb]
-                mb_priv = None if b_priv is None else b_priv[mb]
-                mb_hist = b_hist[mb] if ag.method == "robust" else None   # robust acts and values on history
-
-                # lines 8-9: world model and teacher encoder, ϖ = (θᵗ, ω) ← ϖ − α_wm ∇L_pred (eq. 5);
-                # the actor-critic is fixed: only θᵗ and ω are in the 'wm' optimizer (θᵗ's rate is
-                # min(α_wm, α_ppo), see _adapt_lr).
-                if ag.world_model is not None:
-                    L_pred = loss_pred(ag, mb_priv, mb_actions, b_next_priv[mb], b_wm_valid[mb])
-                    self._step("wm", "loss_pred", L_pred)
-                    logs["loss_pred"].append(L_pred.item())
-
-                # lines 10-11: actor and teacher encoder, ϑ = (θᵗ, θ) on L^{ppo,t} + L^{ppo,s} (eq. 2), each
-                # group averaged over its own samples; students act on the detached zˢ.
-                log_std = ag.actor.log_std
-                mb_z = ag.policy_latent(None if mb_priv is None else mb_priv[:n_t], mb_hist)
-                if b_zs is not None:
-                    mb_z = torch.cat([mb_z, b_zs[mb_s]])
-                mb_mean = ag.actor(mb_z, mb_obs)
-                lp = gaussian_log_prob(mb_actions, mb_mean, log_std)
-                L_ppo_t = ppo_clip_loss(lp[:n_t], mb_log_prob[:n_t], mb_adv[:n_t], alg["clip_eps"])
-                L_ppo = L_ppo_t
-                if b_zs is not None:
-                    L_ppo_s = ppo_clip_loss(lp[n_t:], mb_log_prob[n_t:], mb_adv[n_t:], alg["clip_eps"])
-                    L_ppo = L_ppo + L_ppo_s
-                    logs["loss_ppo_s"].append(L_ppo_s.item())
-                entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
-                with torch.no_grad():                                # KL(π_old ‖ π) for the adaptive α_ppo
-                    old_std, new_std = buf.log_std.exp(), log_std.exp()
-                    kl = (log_std - buf.log_std + (old_std.square() + (b_mean[mb] - mb_mean).square())
-                          / (2 * new_std.square()) - 0.5).sum(-1).mean().item()
-                self._adapt_lr(kl)
-                self._step("ppo", "loss_ppo", L_ppo - alg["entropy_coef"] * entropy)
-                logs["loss_ppo_t"].append(L_ppo_t.item())
-                logs["entropy"].append(entropy.item())
-                logs["approx_kl"].append(kl)
-
-                # line 12: critic φ ← φ − α_ppo ∇L^value (eq. 3), on both groups (see choices)
-                L_value = (ag.value(mb_priv, mb_hist) - b_returns[mb]).square().mean()
-                self._step("value", "loss_value", L_value)
-                logs["loss_value"].append(L_value.item())
-
-                if "hop_bc" in self.optimizers:      # not in the paper: the reference-hop imitation step
-                    self._hop_bc_step(None if mb_priv is None else mb_priv[:n_t], mb_hist, mb_obs[:n_t],
-                                      b_ref[mb_t], b_mean[mb_t], logs)
-
-        # ---- Alg. 1 lines 14-18: student epochs on D^s ----
-        if b_idx_s.numel():
-            with torch.no_grad():                                    # zᵗ target, detached (θᵗ is fixed here)
-                b_zt_s = ag.teacher_encoder(b_priv[b_idx_s])
-            for epoch in range(alg["student_epochs"]):
-                perm = torch.randperm(b_idx_s.numel(), device=self.device)
-                for mb_pos in perm.chunk(alg["student_minibatches"]):
-                    # line 16: θˢ ← θˢ − β ∇(L_moment + λ·L_mse)   (w/o MT: L_mse alone)
-                    parts = loss_student(ag, b_hist[b_idx_s[mb_pos]], b_zt_s[mb_pos], alg["lambda_mse"])
-                    self._step("student", "loss_student", parts["loss_student"])
-                    for k, v in parts.items():
-                        logs[k].append(v.item())
-                    # line 17: θ̂ˢ ← τθ̂ˢ + (1 − τ)θˢ (eq. 8)
-                    if ag.momentum:
-                        ema_update(ag.target_encoder, ag.student_encoder, alg["tau"])
-
-        out = {k: float(np.mean(v)) for k, v in logs.items()}
-        out["lr_ppo"] = self.optimizers["ppo"].param_groups[0]["lr"]
-        if "wm" in self.optimizers:
-            out["lr_wm_teacher_encoder"] = self.optimizers["wm"].param_groups[0]["lr"]
-        out["action_std"] = ag.actor.log_std.exp().mean().item()
-        return out
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Checkpoints (format: README.md, "Training")
-# ---------------------------------------------------------------------------------------------------------
-def to_saveable(x):
-    """numpy arrays -> tensors and numpy scalars -> python, recursively (torch.load(weights_only=True) safe)."""
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x).copy())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, dict):
-        return {k: to_saveable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(to_saveable(v) for v in x)
-    return x
-
-
-def from_saveable(x):
-    """Inverse of to_saveable: tensors -> numpy arrays, recursively."""
-    if isinstance(x, torch.Tensor):
-        return x.numpy()
-    if isinstance(x, dict):
-        return {k: from_saveable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(from_saveable(v) for v in x)
-    return x
-
-
-def robot_sha1() -> str:
-    """SHA-1 of robot.xml, so that evaluate.py --compare can tell checkpoints of a changed robot apart."""
-    from env import ROBOT_XML
-    with open(ROBOT_XML, "rb") as f:
-        return hashlib.sha1(f.read()).hexdigest()
-
-
-def make_checkpoint(cfg: dict, agent: Agent, iteration: int, obs_layout, privileged_layout, num_actions: int,
-                    trainer: DynaWM = None, rng: dict = None, env_state: dict = None) -> dict:
-    """The checkpoint dict; without trainer/rng/env_state it is slim (networks, normalizers, config)."""
-    ckpt = {"format_version": FORMAT_VERSION, "config": cfg, "variant": variant_name(cfg),
-            "iteration": int(iteration),
-            "obs_layout": [[str(n), int(k)] for n, k in obs_layout],
-            "privileged_layout": [[str(n), int(k)] for n, k in privileged_layout],
-            "num_actions": int(num_actions),
-            "robot_sha1": robot_sha1(),
-            "model": {name: {k: v.detach().cpu() for k, v in m.state_dict().items()}
-                      for name, m in agent.networks().items()}}
-    if trainer is not None:
-        ckpt["optimizer"] = {k: o.state_dict() for k, o in trainer.optimizers.items()}
-    if rng is not None:
-        ckpt["rng"] = rng
-    if env_state is not None:
-        ckpt["env_state"] = to_saveable(env_state)
-    return ckpt
-
-
-def slim_checkpoint(ckpt: dict) -> dict:
-    """A copy for shipping: networks, normalizers, config and layouts, without optimizer, RNG and env state."""
-    return {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng", "env_state")}
-
-
-def save_checkpoint(path: str, ckpt: dict) -> None:
-    """Atomic write: a crash leaves either the old file or the new one, never half of one."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp"
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
-
-
-def read_checkpoint(path: str) -> dict:
-    """torch.load(weights_only=True) with one-line errors for a missing file or a file that is no checkpoint."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    if not zipfile.is_zipfile(path):                 # torch.save writes a zip archive
-        raise ValueError(f"{path} is not a DynaWM checkpoint (not a torch.save zip archive)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, ValueError, OSError) as e:
-        raise ValueError(f"{path} is not a DynaWM checkpoint (torch.load failed: {type(e).__name__})") from None
-    if not isinstance(ckpt, dict) or "format_version" not in ckpt or "model" not in ckpt:
-        raise ValueError(f"{path} is not a DynaWM checkpoint (no format_version/model)")
-    if ckpt["format_version"] != FORMAT_VERSION:
-        raise ValueError(f"{path}: checkpoint format {ckpt['format_version']} is not supported "
-                         f"(this code reads format {FORMAT_VERSION})")
-    return ckpt
-
-
-STUDENT_NETWORKS = ("student_encoder", "target_encoder", "predictor")   # θˢ, θ̂ˢ, ξ: what --new-student re-draws
-
-
-def load_networks(agent: Agent, ckpt: dict, skip: tuple = ()) -> None:
-    """Load ckpt["model"] into agent, with a one-line ValueError when they do not match; networks named in
-    `skip` keep their fresh initialization (train.py --new-student)."""
-    nets = agent.networks()
-    if set(nets) - set(skip) != set(ckpt["model"]) - set(skip):
-        raise ValueError(f"checkpoint networks {sorted(ckpt['model'])} do not match its config "
-                         f"(variant {agent.method} needs {sorted(nets)})")
-    for name, m in nets.items():
-        if name in skip:
-            continue
-        try:
-            m.load_state_dict(ckpt["model"][name])
-        except RuntimeError as e:
-            detail = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-            hint = " (train.py --new-student starts the student afresh)" if name in STUDENT_NETWORKS else ""
-            raise ValueError(f"checkpoint network {name!r} does not match its config: {detail[-1]}{hint}") from None
-
-
-def build_agent(ckpt: dict, device="cpu") -> Agent:
-    """The Agent a checkpoint describes, with its weights and normalizer stats loaded."""
-    cfg = ckpt["config"]
-    num_obs = sum(k for _, k in ckpt["obs_layout"])
-    num_priv = sum(k for _, k in ckpt["privileged_layout"])
-    agent = Agent(cfg, num_obs, num_priv, cfg["env"]["observation"]["history_len"], ckpt["num_actions"])
-    load_networks(agent, ckpt)
-    return agent.to(device)
-
-
-def check_layouts(ckpt: dict, env) -> None:
-    """ValueError naming the first difference between the checkpoint's observation layouts and env's."""
-    for key in ("obs_layout", "privileged_layout"):
-        mine = [[str(n), int(k)] for n, k in getattr(env, key)]
-        if mine != ckpt[key]:
-            diff = next((f"{a} vs {b}" for a, b in zip(ckpt[key], mine) if a != b), f"{len(ckpt[key])} vs {len(mine)} pieces")
-            raise ValueError(f"checkpoint {key} does not match this env ({diff})")
-    if ckpt["num_actions"] != env.num_actions:
-        raise ValueError(f"checkpoint has {ckpt['num_actions']} actions, this env {env.num_actions}")
-
-
-def load_checkpoint(path: str, device="cpu") -> tuple:
-    """(cfg, agent in eval mode, raw checkpoint dict) from a file written by train.py (contract API)."""
-    ckpt = read_checkpoint(path)
-    return ckpt["config"], build_agent(ckpt, device).eval(), ckpt
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Benchmark of the learner and the slim-checkpoint tool:  python dynawm.py --bench | --slim IN OUT
+# Benchmark of the learner:  python dynawm.py --bench
 # ---------------------------------------------------------------------------------------------------------
 def matmul_gflops(n: int = 2048, repeats: int = 10, trials: int = 3) -> float:
     """Plain float32 n×n matmul throughput on this machine, best of `trials` (the learner's reference)."""
@@ -730,13 +626,12 @@ def bench_update(cfg: dict, num_envs: int, num_obs: int, num_privileged: int, hi
 
 
 def main(argv=None) -> None:
-    """CLI: --bench (learner timing at the configured sizes) or --slim IN OUT (shipping checkpoint)."""
+    """CLI: --bench, the learner's timing at the configured sizes (checkpoint.py --slim writes a shipping copy)."""
     import argparse
     import json
-    from env import load_config
+    from config import load_config
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bench", action="store_true", help="time one update on a synthetic rollout")
-    p.add_argument("--slim", nargs=2, metavar=("IN", "OUT"), help="write a slim copy of checkpoint IN to OUT")
+    p.add_argument("--bench", action="store_true", required=True, help="time one update on a synthetic rollout")
     p.add_argument("--config", default="config.yaml")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     p.add_argument("--num-envs", type=int, default=None)
@@ -744,15 +639,101 @@ def main(argv=None) -> None:
     p.add_argument("--dims", type=int, nargs=4, default=[30, 236, 5, 8], metavar=("OBS", "PRIV", "H", "ACT"),
                    help="observation sizes of the synthetic rollout (default: this repo's env)")
     args = p.parse_args(argv)
-    if args.slim:
-        save_checkpoint(args.slim[1], slim_checkpoint(read_checkpoint(args.slim[0])))
-        print(f"wrote {args.slim[1]}")
-    elif args.bench:
-        cfg = load_config(args.config, args.set)
-        n = args.num_envs or cfg["runner"]["num_envs"]
-        print(json.dumps(bench_update(cfg, n, *args.dims, trials=args.trials)))
-    else:
-        p.error("nothing to do: give --bench or --slim IN OUT")
+    cfg = load_config(args.config, args.set)
+    n = args.num_envs or cfg["runner"]["num_envs"]
+    print(json.dumps(bench_update(cfg, n, *args.dims, trials=args.trials)))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Not in the paper: the reference-hop aids (README "Choices ... (training)"). Idle at the defaults, the paper's
+# (algorithm.hop_mix = hop_bc_coef = 0). DynaWM calls them at two points: HopAids.execute in collect (the action
+# the robots execute) and HopAids.imitation_step in update, after the PPO step.
+# ---------------------------------------------------------------------------------------------------------
+def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Mean of (mean - ref)^2 over the entries where the reference is defined (not NaN); 0 where none is.
+    Not in the paper: a behaviour-cloning pull toward env.hop_ref_actions (algorithm.hop_bc_coef)."""
+    valid = ~torch.isnan(ref)
+    gap = torch.where(valid, mean - torch.nan_to_num(ref), torch.zeros_like(mean))
+    return gap.square().sum() / valid.sum().clamp(min=1)
+
+
+def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor) -> torch.Tensor:
+    """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
+    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor
+    weighs it): holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs
+    in the hop and nothing else (README "Choices ... (training)")."""
+    free = torch.isnan(ref)
+    gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
+    return gap.square().sum() / free.sum().clamp(min=1)
+
+
+def hop_mix_weight(alg: dict, iteration: int) -> float:
+    """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
+    hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
+    absolute, so a resumed run continues the schedule where it stood."""
+    beta0, span = alg["hop_mix"], alg["hop_mix_iterations"]
+    if not (isinstance(span, (list, tuple)) and len(span) == 2):
+        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
+    start, end = span
+    if isinstance(beta0, bool) or not isinstance(beta0, (int, float)) or not 0.0 <= beta0 <= 1.0:
+        raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
+    if start > end:
+        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")
+    if beta0 == 0.0 or iteration >= end:
+        return 0.0
+    if iteration <= start:
+        return beta0
+    return beta0 * (end - iteration) / (end - start)
+
+
+class HopAids:
+    """Not in the paper: the action mix and the imitation step toward env.hop_ref_actions.
+
+    execute (in collect): where the reference hop is defined, the robots execute (1 - mix)·a + mix·a_ref, a part of
+    the environment for PPO: the buffer keeps the policy's own a_t. imitation_step (in update, hop_bc_coef > 0):
+    a step of its own optimizer 'hop_bc' toward the reference on the teachers' rows; its references are stored in
+    buf.ref_actions during collect.
+    """
+
+    def __init__(self, agent: Agent, alg: dict, step):
+        self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
+        self.imitates = bool(alg["hop_bc_coef"])
+
+    def imitation_params(self, ppo_params: list) -> list:
+        """The imitation step's networks: the PPO step's, or with hop_bc_actor_only the actor θ and std alone, so
+        that θᵗ, and with it the critic's input and the students' target zᵗ, stays with the paper's losses."""
+        return list(self.agent.actor.parameters() if self.alg["hop_bc_actor_only"] else ppo_params)
+
+    def execute(self, env, buf: Rollout, t: int, action: torch.Tensor, mix: float) -> torch.Tensor:
+        """The action the robots execute at step t: `action`, mixed with the reference where it is defined when
+        mix > 0; stores the reference of the state the action is taken in when buf.ref_actions is kept (the
+        imitation step keeps it)."""
+        if self.imitates and buf.ref_actions is None:
+            buf.ref_actions = torch.full(buf.actions.shape, float("nan"), device=action.device)
+        if buf.ref_actions is None and not mix:
+            return action
+        ref = torch.as_tensor(env.hop_ref_actions(), device=action.device).float()
+        if buf.ref_actions is not None:
+            buf.ref_actions[t] = ref
+        return action if not mix else torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
+
+    def imitation_step(self, mb_t: Group) -> dict:
+        """Imitate the reference hop where it is defined, a step of its own optimizer at a fixed rate, so that the KL
+        schedule of the PPO step does not brake it; with hop_bc_anchor, every other entry is held at the rollout's
+        mean (pre-update). Teacher rows only: the teacher sees the riser in its height scan; a student's zˢ does not
+        show the distance to it, and imitating there pulled the actor into the crouch everywhere (every robot fell
+        in 0.4 s). Idle (hop_bc_coef = 0, or no teacher rows): nothing."""
+        if not self.imitates or not len(mb_t):
+            return {}
+        ag, alg, out = self.agent, self.alg, {}
+        mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
+        L_hop_bc = hop_bc_loss(mean, mb_t.ref_actions)
+        L_imitate = L_hop_bc
+        if alg["hop_bc_anchor"]:
+            out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
+            L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
+        self.step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
+        return {"loss_hop_bc": L_hop_bc.item(), **{tag: L.item() for tag, L in out.items()}}
 
 
 if __name__ == "__main__":

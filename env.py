@@ -1,6 +1,8 @@
 """Vectorized MuJoCo environment: N bipedal-wheeled robots on one stair-terrain height field.
 
 Paper: ../shared/paper/dynawm.tex, §III-C (rewards, Table III), §IV-A (terrain, domain randomization, Table IV).
+The terrain is built by terrain.py and the config read by config.py; the stair aids, which are not in the paper,
+live in stair_aids.py and are reached through `self.aids` only (marked "stair aids" below).
 
 Every robot lives in its own simulation of a `mujoco.batch.Batch`; all simulations share one terrain
 height field. State is read and written through `Batch.bind()` arrays, so observations, rewards, PD
@@ -14,7 +16,6 @@ benchmarks raw `Batch.step` against the full `env.step`.
 from __future__ import annotations
 
 import argparse
-import copy
 import hashlib
 import json
 import os
@@ -22,452 +23,22 @@ import time
 
 import mujoco
 import numpy as np
-import yaml
 from mujoco import batch as mjbatch
 
-ROOT = os.path.dirname(os.path.abspath(__file__))
-ROBOT_XML = os.path.join(ROOT, "robot.xml")
-DEFAULT_CONFIG = os.path.join(ROOT, "config.yaml")
+from config import ConfigError, check_ranges, default_env_config, load_config, merge_config
+from stair_aids import StairAids
+from terrain import Terrain, flat_world
+
+ROBOT_XML = os.path.join(os.path.dirname(os.path.abspath(__file__)), "robot.xml")
 
 JOINT_NAMES = ["abad_L", "hip_L", "knee_L", "wheel_L", "abad_R", "hip_R", "knee_R", "wheel_R"]
 LEG = np.array([0, 1, 2, 4, 5, 6])    # position-controlled joints
 WHEEL = np.array([3, 7])              # velocity-controlled joints
 LEFT_LEG, RIGHT_LEG = np.array([0, 1, 2]), np.array([4, 5, 6])
 HIP = np.array([1, 5])
-KNEE = np.array([2, 6])
-RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 SENSOR_NAMES = (["imu_gyro", "imu_acc", "imu_quat", "imu_vel"]
                 + [f"{j}_pos" for j in JOINT_NAMES] + [f"{j}_vel" for j in JOINT_NAMES]
                 + [f"{j}_tau" for j in JOINT_NAMES])
-TERRAIN_TYPES = ("flat", "slope", "stairs_up", "stairs_down", "discrete", "rough")
-
-
-# ----------------------------------------------------------------------------------------------
-# Config: config.yaml holds the defaults; anything else may only override keys that exist there.
-# ----------------------------------------------------------------------------------------------
-class ConfigError(ValueError):
-    """A config key that does not exist, a malformed override, or a range with low > high."""
-
-
-# [low, high] ranges; a range with low > high is an error that names it.
-RANGE_KEYS = tuple("env." + k for k in (
-    "commands.lin_vel_x", "commands.ang_vel_z", "init.yaw", "terrain.step_height",
-    "terrain.stairs.lane_lin_vel_x", "terrain.stairs.lane_heading",
-    "terrain.discrete_block_size", "observation.height_scan.x", "observation.height_scan.y",
-    *(f"randomization.{r}" for r in ("added_base_mass", "com_x", "com_y", "com_z", "friction", "restitution",
-                                     "kp_factor", "kd_factor", "motor_strength", "init_joint_factor"))))
-
-
-def _check_ranges(cfg: dict, prefix: str = "") -> None:
-    """Raise ConfigError for any range of RANGE_KEYS (rooted at `prefix`) with low > high."""
-    for key in RANGE_KEYS:
-        if not key.startswith(prefix):
-            continue
-        node = cfg
-        for part in key[len(prefix):].split("."):
-            node = node.get(part) if isinstance(node, dict) else None
-        if node is None:
-            continue
-        if not (isinstance(node, list) and len(node) == 2):
-            raise ConfigError(f"config range '{key}' must be [low, high], got {node!r}")
-        if node[0] > node[1]:
-            raise ConfigError(f"config range '{key}' has low > high: {node}")
-
-
-# sections whose entries are names of the user's choosing: a config file may add a schedule or a profile
-OPEN_SECTIONS = ("schedules.", "runner.profiles.")
-
-
-def merge_config(base: dict, override: dict, prefix: str = "") -> dict:
-    """Return base updated by override; every key of override must exist in base (but in OPEN_SECTIONS)."""
-    out = copy.deepcopy(base)
-    for k, v in (override or {}).items():
-        key = f"{prefix}{k}"
-        if k not in out and prefix in OPEN_SECTIONS:
-            out[k] = copy.deepcopy(v)
-            continue
-        if k not in out:
-            raise ConfigError(f"unknown config key '{key}'")
-        if isinstance(out[k], dict):
-            if not isinstance(v, dict):
-                raise ConfigError(f"config key '{key}' is a section, got {v!r}")
-            out[k] = merge_config(out[k], v, key + ".")
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-def apply_overrides(cfg: dict, overrides) -> dict:
-    """Apply "a.b.c=value" strings (value parsed as YAML) to cfg; unknown keys raise ConfigError."""
-    for item in overrides or ():
-        if "=" not in item:
-            raise ConfigError(f"override '{item}' is not of the form key=value")
-        key, raw = item.split("=", 1)
-        nested = yaml.safe_load(raw)
-        for part in reversed(key.strip().split(".")):
-            nested = {part: nested}
-        cfg = merge_config(cfg, nested)
-    return cfg
-
-
-def load_config(path: str | None = DEFAULT_CONFIG, overrides=()) -> dict:
-    """Defaults from the repository's config.yaml, merged with the YAML at `path`, then `overrides`."""
-    with open(DEFAULT_CONFIG) as f:
-        cfg = yaml.safe_load(f)
-    if path and os.path.abspath(path) != DEFAULT_CONFIG:
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"config file not found: {path}")
-        with open(path) as f:
-            cfg = merge_config(cfg, yaml.safe_load(f) or {})
-    cfg = apply_overrides(cfg, overrides)
-    _check_ranges(cfg)
-    return cfg
-
-
-# Keys added after checkpoints were first written, with the value that reproduces what the code did before the
-# key existed; a checkpoint's config lacking one of these is filled in (upgrade_config), any other gap is an error.
-# CURRENT: a parameter that the legacy value of another key leaves unused; it takes config.yaml's value.
-CURRENT = "config.yaml's value"
-LEGACY_VALUES = {
-    "env.commands.heading_command": False,    # ω_z was drawn from ang_vel_z directly
-    "env.commands.heading": CURRENT,          # unused when heading_command is false
-    "env.commands.heading_gain": CURRENT,
-    "env.terrain.stairs.geometry": "boxes",   # evaluation lanes were always boxes
-    "env.terrain.stairs_geometry": "heightfield",   # training stairs tiles were height-field ramps
-    "env.rewards.scales.stairs_air_time": 0.0,   # no stepping aid
-    "env.rewards.scales.stairs_clearance": 0.0,
-    "env.rewards.scales.stairs_hop_ref": 0.0,   # no reference hop
-    "env.rewards.hop_ref_zones": CURRENT,     # unused when the aid weighs 0
-    "env.rewards.hop_ref_knee": CURRENT,
-    "env.rewards.hop_ref_sigma": CURRENT,
-    "env.rewards.hop_ref_lookahead": CURRENT,
-    "env.rewards.hop_ref_min_rise": CURRENT,
-    "env.rewards.air_time_min": CURRENT,      # unused when the aids weigh 0
-    "env.rewards.air_time_max": CURRENT,
-    "env.rewards.clearance_max": CURRENT,
-    "env.rewards.stepping_aids_where": "stairs_up",   # the aids paid on stairs-up tiles only
-    "env.termination.stall_time_s": 0.0,      # no stall termination
-    "env.rewards.scales.stall": 0.0,
-    "env.termination.stall_distance": CURRENT,
-    "runner.max_wall_min": None,              # no wall-time limit
-    "algorithm.hop_bc_coef": 0.0,             # no reference-hop imitation
-    "algorithm.lr_hop_bc": CURRENT,           # unused when hop_bc_coef is 0
-    "env.rewards.hop_ref_lean": [0.0, 0.0, 0.0],   # hips at -knee / 2 in every zone
-    "env.rewards.scales.stairs_climb": 0.0,   # no climb-progress aid
-    "algorithm.hop_bc_anchor": 0.0,           # imitation without the anchor
-    "algorithm.hop_bc_actor_only": False,     # imitation trained θᵗ and θ
-    "algorithm.hop_mix": 0.0,                 # no reference-hop action mix
-    "algorithm.hop_mix_iterations": CURRENT,  # unused when hop_mix is 0
-    "env.terrain.stairs.flat_field_columns": 0,   # no flat field beside the lanes
-    "env.terrain.stairs.flat_field_size": CURRENT,
-    "env.terrain.stairs.lane_lin_vel_x": None,    # the lanes drove env.commands
-    "env.terrain.stairs.lane_heading": None,
-    "runner.schedule": None,                  # one stage to runner.iterations
-    "schedules": CURRENT,
-}
-
-
-def hop_reference(d: np.ndarray, zones, knee) -> np.ndarray:
-    """Knee reference (rad) of the reference hop (rewards.hop_ref_*) at riser distances `d` (m, any shape):
-    knee[0] (crouch) for zones[0] >= d > zones[1], knee[1] (extension) for zones[1] >= d > zones[2], knee[2]
-    (tuck) for d <= zones[2]; NaN outside the zones (no riser ahead, or too far). Any per-zone triple works
-    as `knee` (hop_ref_actions passes the hip leans too)."""
-    d0, d1, d2 = zones
-    return np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [float(k) for k in knee], np.nan)
-
-
-def upgrade_config(cfg: dict) -> tuple:
-    """(config with LEGACY_VALUES filled in where missing, the dotted keys filled); ConfigError for any other
-    key of config.yaml that the config lacks (a config from an incompatible version)."""
-    cfg = copy.deepcopy(cfg)
-    reference = load_config(None)
-    filled = []
-    for key, value in LEGACY_VALUES.items():
-        *path, leaf = key.split(".")
-        node, ref = cfg, reference
-        for part in path:
-            node = node.get(part) if isinstance(node, dict) else None
-            ref = ref[part]
-        if isinstance(node, dict) and leaf not in node:
-            node[leaf] = copy.deepcopy(ref[leaf] if value is CURRENT else value)
-            filled.append(key)
-
-    def missing(ref, have, prefix):
-        for k, v in ref.items():
-            if k not in have:
-                yield prefix + k
-            elif isinstance(v, dict) and isinstance(have[k], dict) and k != "profiles":
-                yield from missing(v, have[k], f"{prefix}{k}.")
-    gaps = list(missing(reference, cfg, ""))
-    if gaps:
-        raise ConfigError(f"config lacks keys {gaps}: written by an incompatible version of this code")
-    return cfg, filled
-
-
-def default_env_config() -> dict:
-    """The `env` section of the repository's config.yaml."""
-    return load_config(None)["env"]
-
-
-def flat_world(cfg: dict) -> dict:
-    """The terrain config, with flat mode's border widened so that no robot drives off the ground in one episode.
-
-    Flat mode is one tile with `border` around it. A robot told to drive straight covers up to
-    max|v_x| * episode_length_s (16 m for Table IV's 0.8 m/s over 20 s), and at the map's edge it falls
-    into the void: with the 5 m border, robots with a forward-only command (the stairs recipe's
-    0.3-0.6 m/s, heading 0) left the 9 m half-map after 16-20 s and were counted as falls (README
-    "Choices"). 1.5x the command covers a robot that overshoots it. The other modes keep their border.
-    """
-    t = cfg["terrain"]
-    if t["mode"] != "flat":
-        return t
-    reach = 1.5 * max(abs(v) for v in cfg["commands"]["lin_vel_x"]) * cfg["episode_length_s"] + cfg["init"]["xy_offset"]
-    return {**t, "border": max(t["border"], float(np.ceil(reach - t["tile_size"] / 2)))}   # whole m: exact at 0.5 m spacing
-
-
-# ----------------------------------------------------------------------------------------------
-# Terrain: one height field, a grid of tiles (rows = difficulty levels, columns = types).
-# ----------------------------------------------------------------------------------------------
-class Terrain:
-    """Height samples `heights[ix, iy]` at x = x0 + ix*hs, y = y0 + iy*hs (metres).
-
-    Per tile (level, type): `origins` (spawn point, x y z) and `labels` (step height, 0 off stairs);
-    `types` names the columns (terrain types, or the lanes in stairs mode).
-    """
-
-    def __init__(self, cfg: dict, rng: np.random.Generator):
-        self.mode = cfg["mode"]
-        self._min4 = None
-        self.boxes = []                # (centre xyz, half sizes xyz) of solid boxes MuJoCo collides with
-        self.collision_heights = None  # the height field MuJoCo collides with, where it differs from `heights`
-        if self.mode == "stairs":
-            self._build_stairs(cfg["stairs"], rng)
-        elif self.mode in ("curriculum", "flat"):
-            self._build_grid(cfg, rng)
-        else:
-            raise ConfigError(f"env.terrain.mode must be curriculum, flat or stairs, got '{self.mode}'")
-
-    # -- grid of training tiles ----------------------------------------------------------------
-    def _build_grid(self, cfg, rng):
-        # a flat surface is exact at any spacing, and a coarse one has fewer prisms for the wheels to
-        # test against: flat mode steps 2.5x faster at 0.5 m than at 0.05 m
-        hs = self.hs = cfg["horizontal_scale"] if self.mode == "curriculum" else 0.5
-        types = ["flat"] if self.mode == "flat" else list(cfg["types"])
-        for t in types:
-            if t not in TERRAIN_TYPES:
-                raise ConfigError(f"env.terrain.types: unknown terrain type '{t}' (one of {TERRAIN_TYPES})")
-        self.types = types
-        levels = 1 if self.mode == "flat" else cfg["num_levels"]
-        n = int(round(cfg["tile_size"] / hs))          # samples per tile side
-        nb = int(round(cfg["border"] / hs))
-        self.heights = np.zeros((levels * n + 2 * nb + 1, len(types) * n + 2 * nb + 1), np.float32)
-        self.x0 = self.y0 = -nb * hs
-        self.origins = np.zeros((levels, len(types), 3))
-        self.labels = np.zeros((levels, len(types)))
-        self.geometry = cfg["stairs_geometry"]
-        if self.geometry not in ("boxes", "heightfield"):
-            raise ConfigError(f"env.terrain.stairs_geometry must be boxes or heightfield, got '{self.geometry}'")
-        for lv in range(levels):
-            d = lv / max(levels - 1, 1)                # difficulty in [0, 1]
-            for c, t in enumerate(types):
-                tile, label = self._tile(t, d, n, cfg, rng)
-                ix, iy = nb + lv * n, nb + c * n
-                self.heights[ix:ix + n, iy:iy + n] = tile
-                self.origins[lv, c] = ((lv + 0.5) * n * hs, (c + 0.5) * n * hs, tile[n // 2, n // 2])
-                self.labels[lv, c] = label
-                if self.geometry == "boxes" and t in ("stairs_up", "stairs_down"):
-                    if self.collision_heights is None:
-                        self.collision_heights = self.heights.copy()
-                    self.collision_heights[ix:ix + n, iy:iy + n] = self._add_step_boxes(tile, ix, iy)
-
-    def _add_step_boxes(self, tile, ix, iy):
-        """Stairs tile as solid boxes (vertical risers, exact at any spacing); returns the tile's collision heights.
-
-        A height field joins neighbouring samples by a ramp, so at 0.1 m spacing a 12 cm riser is a 50 deg
-        incline that a wheel rolls up whenever friction > tan(50 deg), where real stairs need the wheel lifted.
-        Every ring of equal height (one step's tread, a square annulus; or the pyramid's top square) becomes
-        four boxes (or one) from under the lowest tread up to the tread. The rings do not overlap, so a wheel
-        is tested against the one or two boxes under it. Under them the collision height field is flat at
-        the lowest tread, except the outer ring, kept at its height so the tile meets its neighbours.
-        """
-        hs, n = self.hs, tile.shape[0]
-        x = self.x0 + (ix + np.arange(n)) * hs       # sample coordinates
-        y = self.y0 + (iy + np.arange(n)) * hs
-        lo = float(tile.min())
-        bottom = lo - 0.1                            # m, boxes reach this far under the lowest tread
-        for v in np.unique(tile):
-            if v <= lo:
-                continue
-            ring = tile == v
-            ii, jj = np.flatnonzero(ring.any(1)), np.flatnonzero(ring.any(0))
-            xa, xb, ya, yb = x[ii[0]] - hs / 2, x[ii[-1]] + hs / 2, y[jj[0]] - hs / 2, y[jj[-1]] + hs / 2
-            hole = ~ring[ii[0]:ii[-1] + 1, jj[0]:jj[-1] + 1]    # the inner rings, a centred square
-            if hole.any():
-                hi_, hj = np.flatnonzero(hole.any(1)) + ii[0], np.flatnonzero(hole.any(0)) + jj[0]
-                ha, hb, ka, kb = x[hi_[0]] - hs / 2, x[hi_[-1]] + hs / 2, y[hj[0]] - hs / 2, y[hj[-1]] + hs / 2
-                parts = ((xa, xb, ya, ka), (xa, xb, kb, yb), (xa, ha, ka, kb), (hb, xb, ka, kb))
-            else:
-                parts = ((xa, xb, ya, yb),)
-            for x0, x1, y0, y1 in parts:
-                self.boxes.append((((x0 + x1) / 2, (y0 + y1) / 2, (v + bottom) / 2),
-                                   ((x1 - x0) / 2, (y1 - y0) / 2, (v - bottom) / 2)))
-        edge = tile[0, 0]
-        return np.where(tile == edge, edge, lo)
-
-    def _tile(self, kind, d, n, cfg, rng):
-        """Heights of one n x n tile of difficulty d, and its label (step height, 0 off stairs)."""
-        hs = self.hs
-        c = (np.arange(n) - (n - 1) / 2) * hs
-        ring = np.maximum(np.abs(c)[:, None], np.abs(c)[None, :])   # Chebyshev distance to the centre
-        half_platform = cfg["platform_size"] / 2
-        if kind == "flat":
-            return np.zeros((n, n)), 0.0
-        if kind == "slope":   # pyramid with a flat top: going out from the centre descends
-            slope = np.tan(np.radians(cfg["max_slope_deg"] * d))
-            return slope * (ring.max() - np.maximum(ring, half_platform)), 0.0
-        if kind in ("stairs_up", "stairs_down"):
-            lo, hi = cfg["step_height"]
-            step = lo + (hi - lo) * d
-            # rings counted from the tile edge (height 0 there, as the neighbours); the centre platform
-            # is the innermost ring. stairs_up: a pit, climbed on the way out; stairs_down: a pyramid.
-            tread = cfg["step_tread"]
-            k = np.floor((ring.max() + hs / 2 - ring) / tread)
-            k_max = np.floor((ring.max() + hs / 2 - half_platform) / tread)
-            k = np.minimum(k, k_max)
-            return (step if kind == "stairs_down" else -step) * k, step
-        if kind == "discrete":   # random rectangular blocks of height +-h or +-h/2
-            h = cfg["max_discrete_height"] * max(d, 0.1)
-            tile = np.zeros((n, n))
-            lo, hi = cfg["discrete_block_size"]
-            for _ in range(cfg["discrete_num_blocks"]):
-                w, l = (rng.uniform(lo, hi, 2) / hs).astype(int)
-                i, j = rng.integers(0, n - w), rng.integers(0, n - l)
-                tile[i:i + w, j:j + l] = rng.choice([-h, -h / 2, h / 2, h])
-            tile[ring < half_platform] = 0.0      # keep the spawn platform flat
-            return tile, 0.0
-        if kind == "rough":
-            r = cfg["max_rough"] * max(d, 0.1)
-            return rng.uniform(-r, r, (n, n)), 0.0
-        raise AssertionError(kind)
-
-    # -- evaluation staircases -----------------------------------------------------------------
-    def _build_stairs(self, cfg, rng):
-        """Lanes along y, each: flat run-up, num_steps ascending steps, flat top landing (facing +x)."""
-        lanes = cfg["lanes"]
-        if not lanes:
-            raise ConfigError("env.terrain.stairs.lanes is empty")
-        keys = {"tread", "riser", "num_steps", "riser_noise", "tread_noise", "lip"}
-        for i, lane in enumerate(lanes):
-            if set(lane) != keys:
-                bad = sorted(set(lane) ^ keys)
-                raise ConfigError(f"env.terrain.stairs.lanes[{i}]: unknown or missing keys {bad}")
-        hs = self.hs = cfg["horizontal_scale"]
-        self.geometry = cfg["geometry"]
-        if self.geometry not in ("boxes", "heightfield"):
-            raise ConfigError(f"env.terrain.stairs.geometry must be boxes or heightfield, got '{self.geometry}'")
-        n_field = int(cfg["flat_field_columns"])
-        if n_field < 0:
-            raise ConfigError(f"env.terrain.stairs.flat_field_columns must be >= 0, got {n_field}")
-        field = float(cfg["flat_field_size"]) if n_field else 0.0
-        profiles = []
-        for lane in lanes:
-            x = cfg["run_up"]
-            edges, tops = [x], [0.0]
-            for _ in range(lane["num_steps"]):
-                tops.append(tops[-1] + lane["riser"] + rng.uniform(-1, 1) * lane["riser_noise"])
-                x += lane["tread"] + rng.uniform(-1, 1) * lane["tread_noise"]
-                edges.append(x)
-            profiles.append((np.array(edges[:-1]), np.array(tops[1:]), edges[-1], lane))
-        length = max(max(p[2] for p in profiles) + cfg["landing"], field)
-        lane_w = cfg["lane_width"]
-        nb = int(round(cfg["border"] / hs))
-        nx = int(round(length / hs)) + 2 * nb + 1
-        ny = int(round((lane_w * len(lanes) + field) / hs)) + 2 * nb + 1
-        self.x0 = self.y0 = -nb * hs
-        xs = self.x0 + np.arange(nx) * hs
-        self.heights = np.zeros((nx, ny), np.float32)
-        self.num_lanes, n_cols = len(lanes), len(lanes) + n_field
-        self.lane_start_x = np.full(n_cols, np.nan)       # NaN on the flat field's columns: no flight there
-        self.lane_top_x = np.full(n_cols, np.nan)
-        self.lane_end_x = np.full(n_cols, length)
-        self.lane_y = (np.arange(len(lanes)) + 0.5) * lane_w
-        self.origins = np.zeros((1, n_cols, 3))
-        self.labels = np.zeros((1, n_cols))
-        # the flat field (not in the paper): a square beside the last lane; its columns spawn at its centre
-        self.origins[0, len(lanes):] = (field / 2, lane_w * len(lanes) + field / 2, 0.0)
-        boxes = []          # the solid steps and lips (collided with when geometry is boxes)
-        for i, (edges, tops, top_x, lane) in enumerate(profiles):
-            y_half = lane_w / 2
-            for k, (x0, top) in enumerate(zip(edges, tops)):
-                x1 = edges[k + 1] if k + 1 < len(edges) else length
-                # solid from 0.1 m under the ground up to the tread
-                boxes.append((((x0 + x1) / 2, self.lane_y[i], (top - 0.1) / 2),
-                              ((x1 - x0) / 2, y_half, (top + 0.1) / 2)))
-                if lane["lip"] > 0:   # one height-map sample wide, as in the height map
-                    boxes.append(((x0 + hs / 2, self.lane_y[i], top + lane["lip"] / 2),
-                                  (hs / 2, y_half, lane["lip"] / 2)))
-            # a step's rise sits at its edge: samples at x >= edge take that step's height
-            idx = np.searchsorted(edges, xs + 1e-9, side="right") - 1
-            prof = np.where(idx >= 0, tops[np.clip(idx, 0, None)], 0.0)
-            # a raised lip, one sample wide, on the nosing of every step (irregular stairs, §IV-D)
-            prof[np.searchsorted(xs, edges - 1e-9)] += lane["lip"]
-            j0 = nb + int(round(i * lane_w / hs))
-            self.heights[:, j0:j0 + int(round(lane_w / hs)) + 1] = prof[:, None]
-            self.lane_start_x[i], self.lane_top_x[i] = edges[0], top_x
-            self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)
-            self.labels[0, i] = lane["riser"]
-        self.types = [f"lane{i}" for i in range(len(lanes))] + ["flat_field"] * n_field
-        if self.geometry == "boxes":
-            self.boxes = boxes
-
-    # -- queries -------------------------------------------------------------------------------
-    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Terrain height under points (any shape), the minimum of the 2 x 2 surrounding samples."""
-        if self._min4 is None:   # min over each 2 x 2 block, once: one gather per query point
-            h = self.heights
-            self._min4 = np.minimum(np.minimum(h[:-1, :-1], h[1:, :-1]), np.minimum(h[:-1, 1:], h[1:, 1:]))
-        nx, ny = self._min4.shape
-        i = np.clip(((x - self.x0) / self.hs).astype(np.int64), 0, nx - 1)
-        j = np.clip(((y - self.y0) / self.hs).astype(np.int64), 0, ny - 1)
-        return self._min4.ravel()[i * ny + j]
-
-    def add_to_spec(self, spec: mujoco.MjSpec):
-        """Add the terrain to a robot spec: the height field (or, for box stairs lanes, a ground plane) and
-        the boxes (stairs lanes and, with stairs_geometry: boxes, the training grid's stairs tiles).
-
-        Steps are boxes: their edges are exact at any tread, and a wheel's collision with a box is
-        analytic, where the height field tests every prism under the wheel (at the 1-2 cm spacing exact
-        treads need, 3-6x the cost of a whole physics step at 5 cm).
-        """
-        if self.mode == "stairs" and self.geometry == "boxes":
-            self._add_geom(spec, "ground", mujoco.mjtGeom.mjGEOM_PLANE, [0, 0, 0], [0, 0, 1])
-        else:
-            h = self.heights if self.collision_heights is None else self.collision_heights
-            nx, ny = h.shape
-            lo, hi = float(h.min()), float(h.max())
-            elev = max(hi - lo, 1e-3)
-            hf = spec.add_hfield()
-            hf.name = "terrain"
-            hf.nrow, hf.ncol = ny, nx            # MuJoCo: rows run along y, columns along x
-            hf.size = [(nx - 1) * self.hs / 2, (ny - 1) * self.hs / 2, elev, 1.0]
-            hf.userdata = ((h.T - lo) / elev).ravel().astype(np.float32).tolist()
-            g = self._add_geom(spec, "terrain", mujoco.mjtGeom.mjGEOM_HFIELD,
-                               [self.x0 + (nx - 1) * self.hs / 2, self.y0 + (ny - 1) * self.hs / 2, lo], [0, 0, 0])
-            g.hfieldname = "terrain"
-        for k, (pos, half) in enumerate(self.boxes):
-            self._add_geom(spec, f"step{k}", mujoco.mjtGeom.mjGEOM_BOX, pos, half)
-
-    @staticmethod
-    def _add_geom(spec, name, kind, pos, size):
-        g = spec.worldbody.add_geom()
-        g.name, g.type, g.pos, g.size = name, kind, list(pos), list(size)
-        g.contype, g.conaffinity = 0, 1
-        # friction and restitution come from the robot's geoms: friction combines by max (the terrain's
-        # is the lowest randomized value) and solref by solmix weight (the terrain's weight is ~0).
-        g.friction = [0.1, 0.005, 0.0001]
-        g.solmix = 1e-6
-        g.rgba = [0.55, 0.6, 0.65, 1]
-        return g
 
 
 # ----------------------------------------------------------------------------------------------
@@ -517,7 +88,7 @@ class WheelLeggedEnv:
 
     def __init__(self, cfg_env: dict, num_envs: int, seed: int = 0):
         self.cfg = cfg = merge_config(default_env_config(), cfg_env, "env.")
-        _check_ranges(cfg, "env.")
+        check_ranges(cfg, "env.")
         self.num_envs = N = int(num_envs)
         if N < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
@@ -592,15 +163,6 @@ class WheelLeggedEnv:
         self.num_actions = 8
         self._noise_vec = self._build_noise_vector()
 
-        # -- rewards (Table III): term name -> weight; functions are `_reward_<name>` -----------------
-        self.reward_scales = dict(cfg["rewards"]["scales"])
-        for name in self.reward_scales:
-            if not hasattr(self, f"_reward_{name}"):
-                raise ConfigError(f"env.rewards.scales: no reward term '{name}'")
-        # a term weighted 0 is neither computed nor logged (legged_gym), so an unused aid costs nothing
-        self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
-        self._climb_on = "stairs_climb" in self.reward_terms     # keep the climb_best ratchet only then
-
         # -- per-robot state ---------------------------------------------------------------------
         self.commands = np.zeros((N, 2))            # v_x (m/s), omega_z (rad/s)
         self.actions = np.zeros((N, 8))
@@ -612,7 +174,6 @@ class WheelLeggedEnv:
         self.episode_step = np.zeros(N, np.int64)
         self.command_timer = np.zeros(N)
         self.heading_cmd = np.zeros(N)   # rad, world-frame target heading (commands.heading_command)
-        self.episode_sums = np.zeros((N, len(self.reward_terms)))
         self.commanded_distance = np.zeros(N)
         self.obs_history = np.zeros((N, self.history_len, self.num_obs), np.float32)
         # randomized parameters (Table IV); factors are 1 and offsets 0 with randomization off
@@ -626,18 +187,9 @@ class WheelLeggedEnv:
         # curriculum: a robot keeps its column (type / lane) and moves between rows (levels)
         n_levels, n_types = self.terrain.origins.shape[:2]
         self.terrain_type = np.arange(N) % n_types
-        # robots whose column is a stairs-up tile: where the stepping aids (stairs_air_time, stairs_clearance) pay
-        # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, README);
-        # rewards.stepping_aids_where: everywhere pays them on every tile (a stepping stage, README)
-        stairs_up_cols = [c for c, t in enumerate(self.terrain.types) if t == "stairs_up"]
         # stairs mode: robots on a stair lane (not on the flat field beside them, terrain.stairs.flat_field_columns)
         self.on_lane = (self.terrain_type < self.terrain.num_lanes) if self.terrain.mode == "stairs" \
             else np.zeros(N, bool)
-        self.on_stairs_up = np.isin(self.terrain_type, stairs_up_cols) | self.on_lane
-        where = cfg["rewards"]["stepping_aids_where"]
-        if where not in ("stairs_up", "everywhere"):
-            raise ConfigError(f"env.rewards.stepping_aids_where must be stairs_up or everywhere, got '{where}'")
-        self.aid_tiles = self.on_stairs_up | (where == "everywhere")
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0
         self.terrain_level = self.rng.integers(0, init_max + 1, N)
         self.env_origins = np.zeros((N, 3))
@@ -650,12 +202,22 @@ class WheelLeggedEnv:
         self.wheel_forces, self.wheel_pos_b = np.zeros((N, 2, 3)), np.zeros((N, 2, 3))
         self.wheel_contact = np.zeros((N, 2), bool)
         self.wheel_pos_w = np.zeros((N, 2, 3))      # m, wheel centres in the world frame
-        self.wheel_air_time = np.zeros((N, 2))      # s each wheel has been off the ground, 0 in contact
-        self.climb_best = np.zeros(N)               # m, highest ground under both wheels this episode (stairs_climb)
-        self.stall_anchor = np.zeros((N, 2))        # m, base xy where the robot last moved stall_distance
-        self.stall_timer = np.zeros(N)              # s since then
-        self.touchdown_air_time = np.zeros((N, 2))  # s of flight that ended at this step (0 if none)
         self.terrain_label = np.zeros(N)
+
+        # -- stair aids (not in the paper, stair_aids.py): their state, reward terms and stall termination ----
+        self.aids = StairAids(self)
+
+        # -- rewards (Table III): term name -> weight; functions are `_reward_<name>`, here or (aids) on self.aids
+        self.reward_scales = dict(cfg["rewards"]["scales"])
+        fns = {n: getattr(self, f"_reward_{n}", None) or getattr(self.aids, f"_reward_{n}", None)
+               for n in self.reward_scales}
+        for name, fn in fns.items():
+            if fn is None:
+                raise ConfigError(f"env.rewards.scales: no reward term '{name}'")
+        # a term weighted 0 is neither computed nor logged (legged_gym), so an unused aid costs nothing
+        self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
+        self._reward_fns = [fns[n] for n in self.reward_terms]
+        self.episode_sums = np.zeros((N, len(self.reward_terms)))
 
     @staticmethod
     def _size(layout):
@@ -675,9 +237,6 @@ class WheelLeggedEnv:
     def reset(self) -> dict:
         """Reset every robot; return the observation dict."""
         self._reset_robots(np.arange(self.num_envs))
-        self._refresh_state()
-        if self._climb_on:
-            self.climb_best[:] = self._ground_under_wheels()
         self._update_heading_command()
         return self._observe(np.arange(self.num_envs), self._height_scan())
 
@@ -716,18 +275,15 @@ class WheelLeggedEnv:
         self.episode_step += 1
         self.command_timer += self.dt
         self.commanded_distance += np.abs(self.commands[:, 0]) * self.dt
-        self.touchdown_air_time = np.where(self.wheel_contact, self.wheel_air_time, 0.0)
-        self.wheel_air_time = np.where(self.wheel_contact, 0.0, self.wheel_air_time + self.dt)
-        self._update_stall_timer()
+        self.aids.after_physics()        # stair aids: the wheels' flight times, the stall timer
 
         # rewards: each term times its weight and dt (reward per policy step = weighted rate x dt)
-        terms = np.stack([getattr(self, f"_reward_{n}")() for n in self.reward_terms], 1)
+        terms = np.stack([fn() for fn in self._reward_fns], 1)
         terms = np.nan_to_num(terms) * np.array([self.reward_scales[n] for n in self.reward_terms]) * self.dt
         terms[unstable] = 0.0
         reward = terms.sum(1)
         self.episode_sums += terms
-        if self._climb_on:                                  # after stairs_climb has paid this step
-            self.climb_best = np.maximum(self.climb_best, self._ground_under_wheels())
+        self.aids.after_rewards()        # stair aids: the climb ratchet, once stairs_climb has paid this step
 
         time_out = self.episode_step >= self.max_episode_length
         terminated = self._terminated() | unstable
@@ -746,9 +302,6 @@ class WheelLeggedEnv:
             info["episode"] = self._episode_stats(ids)
             self._update_curriculum(ids)
             self._reset_robots(ids)
-            self._refresh_state(ids)
-            if self._climb_on:
-                self.climb_best[ids] = self._ground_under_wheels(ids)
             scan[ids] = self._height_scan(ids)
 
         resample = np.flatnonzero(self.command_timer >= self.cfg["commands"]["resample_time_s"])
@@ -819,10 +372,14 @@ class WheelLeggedEnv:
             o = o + self.rng.uniform(-1, 1, o.shape) * self._noise_vec
         return o
 
+    def base_yaw(self, ids=slice(None)) -> np.ndarray:
+        """(n,) rad, the heading of the robots `ids`: their base's yaw."""
+        return yaw_of(self.base_quat[ids])
+
     def _height_scan(self, ids=slice(None)) -> np.ndarray:
         """clip(base_z - h - nominal height, -1, 1) on the yaw-aligned grid around the robots ids."""
         pos = self.base_pos[ids].astype(np.float32)      # float32: 187 points per robot, half the cost
-        yaw = yaw_of(self.base_quat[ids]).astype(np.float32)
+        yaw = self.base_yaw(ids).astype(np.float32)
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         px, py = self._scan_x, self._scan_y
         h = self.terrain.height_at(pos[:, :1] + c * px - s * py, pos[:, 1:2] + s * px + c * py)
@@ -906,93 +463,17 @@ class WheelLeggedEnv:
         # implemented as written.
         return np.linalg.norm(np.maximum(0.0, self.joint_pos[:, HIP] - self.cfg["rewards"]["hip_rate_threshold"]), axis=1)
 
-    def _reward_stairs_air_time(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
-        # while v_x is commanded, each touchdown pays its flight time above air_time_min, capped at
-        # air_time_max (legged_gym's feet_air_time, positive part). A vertical riser needs a lifted wheel.
-        r = self.cfg["rewards"]
-        paid = np.clip(self.touchdown_air_time - r["air_time_min"], 0.0, r["air_time_max"] - r["air_time_min"])
-        return paid.sum(1) * self._stepping_aid_on()
-
-    def _reward_stairs_clearance(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
-        # while v_x is commanded, each wheel off the ground earns its height above the terrain under its
-        # centre, up to clearance_max and divided by it (0..2 per robot): a riser h needs h of clearance.
-        r = self.cfg["rewards"]
-        h = self.wheel_pos_w[..., 2] - self.wheel_radius - self._wheel_ground()
-        lifted = np.clip(h, 0.0, r["clearance_max"]) / r["clearance_max"] * ~self.wheel_contact
-        return lifted.sum(1) * self._stepping_aid_on()
-
-    def _wheel_ground(self, ids=slice(None)) -> np.ndarray:
-        """(n, 2) m, the terrain height under each wheel's centre (robots `ids`)."""
-        w = self.wheel_pos_w[ids]
-        return self.terrain.height_at(w[..., 0], w[..., 1])
-
-    def _ground_under_wheels(self, ids=slice(None)) -> np.ndarray:
-        """(n,) m, the lower of the terrain heights under the two wheels' centres: a wheel's centre is over a
-        tread only once that wheel has climbed its riser."""
-        return self._wheel_ground(ids).min(1)
-
-    def _reward_stairs_climb(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles, while v_x
-        # is commanded, the height (m) by which the ground under both wheels rises above its highest so far in
-        # this episode (climb_best, a ratchet), per second; weight x dt x this = weight x metres climbed. A
-        # climb pays once, whether or not the robot falls after it.
-        gain = np.maximum(self._ground_under_wheels() - self.climb_best, 0.0)
-        return gain / self.dt * self._stepping_aid_on()
-
-    def _reward_stairs_hop_ref(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): a reference hop for a box
-        # riser, as knee angles by the distance d from a wheel's front to the riser ahead of it (riser_distance):
-        # crouch, extend, then tuck until the wheel is over the riser. Each wheel in a zone earns
-        # exp(-((q_knee - q_ref) / hop_ref_sigma)^2) (0..2 per robot). Zones and angles come from a scripted
-        # hop over the shipped teacher that lands on 12 cm box treads (README "Results").
-        r = self.cfg["rewards"]
-        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
-        ref = hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"])
-        in_zone = ~np.isnan(ref)
-        err = np.where(in_zone, self.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
-        return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
-
+    # ------------------------------------------------------------------------------------------
+    # Stair aids (not in the paper): what dynawm.py, evaluate.py and their tests ask the env for
+    # ------------------------------------------------------------------------------------------
     def hop_ref_actions(self) -> np.ndarray:
-        """(N, 8) actions of the reference hop (rewards.hop_ref_*) where the stepping aids are on: both knees at
-        hop_reference of the leading wheel's riser distance (a symmetric hop), both hips at -knee / 2, which keeps
-        the wheel under the hip (both links 0.22 m), plus the zone's hop_ref_lean; NaN elsewhere, and always for
-        abad and wheels."""
-        r, scale = self.cfg["rewards"], self.cfg["control"]["leg_action_scale"]
-        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        q = np.where(self._stepping_aid_on(), hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
-        lean = hop_reference(d, r["hop_ref_zones"], r["hop_ref_lean"])      # NaN q makes the hips NaN too
-        out = np.full((self.num_envs, 8), np.nan)
-        for knee, hip in zip(KNEE, HIP):
-            out[:, knee] = (q - self.default_joint_pos[knee]) / scale
-            out[:, hip] = (-q / 2 + lean - self.default_joint_pos[hip]) / scale
-        return out
+        """(N, 8) actions of the reference hop, NaN where there is none: StairAids.hop_ref_actions."""
+        return self.aids.hop_ref_actions()
 
-    def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
-        """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point
-        ahead, within `lookahead`, that stands `min_rise` above the ground under the wheel's centre; the distance
-        turns negative while the wheel's front is over the riser, down to -radius when its centre is; inf where none."""
-        yaw = yaw_of(self.base_quat)
-        fwd = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)[:, None, None, :]          # (N, 1, 1, 2)
-        w = self.wheel_pos_w[..., :2]                                                 # (N, 2, 2)
-        ground = self._wheel_ground()                                                 # (N, 2)
-        ahead = np.arange(-self.wheel_radius, lookahead + 1e-9, RISER_SAMPLE)         # m past the wheel's front
-        pts = w[:, :, None, :] + (self.wheel_radius + ahead)[None, None, :, None] * fwd   # (N, 2, K, 2)
-        rise = self.terrain.height_at(pts[..., 0], pts[..., 1]) - ground[..., None] > min_rise
-        first = np.argmax(rise, axis=2)
-        return np.where(rise.any(axis=2), ahead[first], np.inf)
-
-    def _reward_stall(self):
-        # Not in Table III (weight 0 = the paper): 1 on the step a stall ends the episode (termination.stall_time_s),
-        # so weight x dt is the penalty of one stall (legged_gym's termination term, for stalls only). Without it
-        # a stall still pays stall_time_s of rewards before it ends, and a failed climb none.
-        return self._stalled().astype(float)
-
-    def _stepping_aid_on(self) -> np.ndarray:
-        """Where the stepping aids pay: robots on their tiles (stairs-up, or all with stepping_aids_where:
-        everywhere) told to drive (|v_x^cmd| > 0.1 m/s)."""
-        return self.aid_tiles & (np.abs(self.commands[:, 0]) > 0.1)
+    @property
+    def stall_timer(self) -> np.ndarray:
+        """(N,) s since each robot last moved while told to drive (StairAids, termination.stall_time_s)."""
+        return self.aids.stall_timer
 
     # ------------------------------------------------------------------------------------------
     # Termination, curriculum, resets
@@ -1001,27 +482,7 @@ class WheelLeggedEnv:
         t = self.cfg["termination"]
         contact = np.linalg.norm(self._cfrc[:, self.contact_bodies, 3:6], axis=2).max(1) > t["contact_force"]
         tilt = np.linalg.norm(self.projected_gravity[:, :2], axis=1) > t["max_tilt"]
-        return contact | tilt | self._stalled()
-
-    def _stalled(self) -> np.ndarray:
-        """Robots whose stall ends their episode at this step (all False with stall_time_s 0, the paper)."""
-        t = self.cfg["termination"]["stall_time_s"]
-        return self.stall_timer > t if t > 0 else np.zeros(self.num_envs, bool)
-
-    def _update_stall_timer(self):
-        """Time since each robot's base last moved stall_distance while told to drive (|v_x^cmd| > 0.1 m/s).
-
-        Not in the paper (stall_time_s 0 = off): in a stairs-practice stage, stopping in front of a riser
-        keeps every reward but v_x tracking, and the policies learned to stop there rather than risk a
-        fall (README "Results"); ending the episode after a stall makes it cost what a fall costs.
-        """
-        if self.cfg["termination"]["stall_time_s"] <= 0:    # off (the paper): no per-step work
-            return
-        dist = np.linalg.norm(self.base_pos[:, :2] - self.stall_anchor, axis=1)
-        moved = dist >= self.cfg["termination"]["stall_distance"]
-        restart = moved | (np.abs(self.commands[:, 0]) <= 0.1)
-        self.stall_anchor[restart] = self.base_pos[restart, :2]
-        self.stall_timer = np.where(restart, 0.0, self.stall_timer + self.dt)
+        return contact | tilt | self.aids.stalled()      # stair aids: the stall termination
 
     def _episode_stats(self, ids) -> dict:
         length_s = np.maximum(self.episode_step[ids], 1) * self.dt
@@ -1117,11 +578,12 @@ class WheelLeggedEnv:
         c = self.cfg["commands"]
         if not c["heading_command"]:
             return
-        err = np.angle(np.exp(1j * (self.heading_cmd - yaw_of(self.base_quat))))
+        err = np.angle(np.exp(1j * (self.heading_cmd - self.base_yaw())))
         self.commands[:, 1] = np.clip(c["heading_gain"] * err, *c["ang_vel_z"])
 
     def _reset_robots(self, ids):
-        """Fresh state, randomization and command for the robots `ids`; the others are untouched."""
+        """Fresh state, randomization and command for the robots `ids`, derived state refreshed; the others are
+        untouched."""
         n = len(ids)
         self._randomize(ids)
         self.env_origins[ids] = self.terrain.origins[self.terrain_level[ids], self.terrain_type[ids]]
@@ -1160,10 +622,9 @@ class WheelLeggedEnv:
         self.last_last_actions[ids] = 0.0
         self.last_joint_vel[ids] = 0.0
         self.last_base_vel_w[ids] = 0.0
-        self.wheel_air_time[ids] = 0.0
-        self.stall_anchor[ids] = xy
-        self.stall_timer[ids] = 0.0
         self._resample_commands(ids)
+        self._refresh_state(ids)
+        self.aids.reset(ids)             # stair aids: fresh flight times, stall timer and climb ratchet
 
     # ------------------------------------------------------------------------------------------
     # Stairs mode geometry, checkpoint state
@@ -1184,14 +645,13 @@ class WheelLeggedEnv:
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
-                     "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer", "climb_best")
-    # absent from older checkpoints: each starts from its reset value
-    _STATE_ADDED_LATER = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best")
+                     "env_origins", "_expected_time")      # then the stair aids' StairAids.STATE_ARRAYS
     _SIM_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
 
     def state_dict(self) -> dict:
         """Everything needed to continue exactly: simulation state, per-robot buffers, curriculum, RNG."""
         d = {k: np.array(getattr(self, k)) for k in self._STATE_ARRAYS}
+        d.update(self.aids.state_dict())
         d["sim"] = {f: np.array(self.batch.bind(f)) for f in self._SIM_FIELDS}
         d["terrain_checksum"] = self._terrain_checksum()
         d["rng"] = json.dumps(self.rng.bit_generator.state)
@@ -1210,10 +670,10 @@ class WheelLeggedEnv:
         if d["terrain_checksum"] != self._terrain_checksum():
             raise ValueError("env state was saved on another terrain (different terrain config or seed)")
         for k in self._STATE_ARRAYS:
-            if k in d:
-                getattr(self, k)[...] = np.asarray(d[k])
-            elif k not in self._STATE_ADDED_LATER:
+            if k not in d:
                 raise ValueError(f"env state lacks '{k}'")
+            getattr(self, k)[...] = np.asarray(d[k])
+        self.aids.load_state_dict(d)
         self._write_dynamics(np.arange(self.num_envs))
         for f in self._SIM_FIELDS:
             self.batch.bind(f)[...] = np.asarray(d["sim"][f])

@@ -65,7 +65,8 @@ class RunningNorm(nn.Module):
 
 
 class Encoder(nn.Module):
-    """E_θ: an MLP to a latent z; optionally L2-normalized (the CTS re-implementations normalize both latents).
+    """E_θ: an MLP to a latent z; optionally L2-normalized (not in the paper, a choice: policy.normalize_latent, as
+    the CTS re-implementations normalize both latents).
 
     Accepts (N, D) or (N, H, D) input; a history is flattened oldest-first, as the env delivers it.
     """
@@ -86,7 +87,8 @@ class Actor(nn.Module):
     def __init__(self, latent_dim: int, num_obs: int, hidden: list, num_actions: int, act: str, init_std: float):
         super().__init__()
         self.net = mlp(latent_dim + num_obs, hidden, num_actions, act)
-        # Small last layer: the first actions stay near the default pose instead of saturating the clip.
+        # Not in the paper (a choice): a last layer scaled by 0.01, so that the first actions stay near the default
+        # pose instead of saturating the clip.
         with torch.no_grad():
             self.net[-1].weight.mul_(0.01)
             self.net[-1].bias.zero_()

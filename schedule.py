@@ -7,7 +7,7 @@ state over otherwise. Networks, optimizers, normalizers and the iteration count 
 """
 import re
 
-from env import ConfigError, _check_ranges, apply_overrides
+from config import ConfigError, apply_overrides, check_ranges
 
 STAGE_KEYS = {"name", "until", "set", "new_env"}
 # what a stage after the first may not change: the networks' shapes, the robot count and groups, the run itself
@@ -88,5 +88,5 @@ def stage_config(base: dict, stages: list, k: int, overrides: list) -> dict:
         except ConfigError as e:
             raise ConfigError(f"schedules.{base['runner']['schedule']}[{i}] ({st['name']}): {e}") from None
     cfg = apply_overrides(cfg, overrides)
-    _check_ranges(cfg)
+    check_ranges(cfg)
     return cfg

@@ -27,9 +27,11 @@ import numpy as np
 import torch
 import yaml
 
+import checkpoint
 import dynawm
 import schedule
-from env import ConfigError, WheelLeggedEnv, apply_overrides, load_config, upgrade_config
+from config import ConfigError, apply_overrides, load_config, upgrade_config
+from env import WheelLeggedEnv
 from metrics import pc_correlation
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
@@ -105,7 +107,7 @@ def resolve_base(args, ckpt=None) -> tuple:
         cfg, filled = upgrade_config(ckpt.get("base_config", ckpt["config"]))
         if filled:
             print(f"note: {args.resume} predates config keys {filled}; using the values that reproduce its "
-                  "training (env.LEGACY_VALUES)", file=sys.stderr)
+                  "training (config.LEGACY_VALUES)", file=sys.stderr)
         earlier = list(ckpt.get("overrides", []))
     else:
         cfg = load_config(args.config)
@@ -293,7 +295,7 @@ class MetricsLog:
 
 
 def rng_state() -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": dynawm.to_saveable(np.random.get_state(legacy=False))}
+    state = {"torch": torch.get_rng_state(), "numpy": checkpoint.to_saveable(np.random.get_state(legacy=False))}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -301,7 +303,7 @@ def rng_state() -> dict:
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(dynawm.from_saveable(state["numpy"]))
+    np.random.set_state(checkpoint.from_saveable(state["numpy"]))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
@@ -324,7 +326,7 @@ class Run:
             raise ConfigError("--new-env needs --resume")
         if args.new_student and not args.new_env:   # a new history length cannot take the saved robot histories
             raise ConfigError("--new-student needs --resume and --new-env")
-        ckpt = dynawm.read_checkpoint(args.resume) if args.resume else None
+        ckpt = checkpoint.read_checkpoint(args.resume) if args.resume else None
         if ckpt is not None and "optimizer" not in ckpt:
             raise ValueError(f"{args.resume} is a slim checkpoint (no optimizer/env state); resume needs a full one")
         self.base, self.overrides = resolve_base(args, ckpt)
@@ -346,11 +348,11 @@ class Run:
         self.stats = EpisodeStats(env.num_envs, self.trainer.is_student.cpu().numpy())
         self.start, self.wall_offset, self.t_start = 0, 0.0, time.time()
         if ckpt is not None:
-            dynawm.check_layouts(ckpt, env)
+            checkpoint.check_layouts(ckpt, env)
             if args.new_student and not self.agent.has_student_group:
                 raise ConfigError(f"--new-student: method {self.agent.method} has no distilled student")
-            fresh = dynawm.STUDENT_NETWORKS if args.new_student else ()
-            dynawm.load_networks(self.agent, ckpt, skip=fresh)
+            fresh = checkpoint.STUDENT_NETWORKS if args.new_student else ()
+            checkpoint.load_networks(self.agent, ckpt, skip=fresh)
             # Adam moments of the old θˢ, ξ do not fit new ones
             restore_optimizers(self.trainer, ckpt["optimizer"], upgrade_config(ckpt["config"])[0]["algorithm"],
                                skip=("student",) if args.new_student else ())
@@ -360,7 +362,7 @@ class Run:
             if args.new_env:
                 self.obs = env.reset()
             else:
-                env_state = dynawm.from_saveable(ckpt["env_state"])
+                env_state = checkpoint.from_saveable(ckpt["env_state"])
                 try:
                     env.load_state_dict(env_state["env"])
                 except ValueError as e:
@@ -385,13 +387,14 @@ class Run:
     def save(self, iteration: int, periodic: bool) -> dict:
         """Full checkpoint to checkpoints/last.pt (and ckpt_<it>.pt when periodic, stage_<name>.pt at the end
         of a stage), atomically."""
-        ck = dynawm.make_checkpoint(self.cfg, self.agent, iteration, self.env.obs_layout, self.env.privileged_layout,
-                                    self.env.num_actions, trainer=self.trainer, rng=rng_state(),
-                                    env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
+        ck = checkpoint.make_checkpoint(self.cfg, self.agent, iteration, self.env.obs_layout,
+                                        self.env.privileged_layout, self.env.num_actions, trainer=self.trainer,
+                                        rng=rng_state(),
+                                        env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
         ck.update(wall_s=self.wall_s(), base_config=self.base, overrides=self.overrides,
                   stage=self.stages[self.k]["name"])
         last = os.path.join(self.ckpt_dir, "last.pt")
-        dynawm.save_checkpoint(last, ck)
+        checkpoint.save_checkpoint(last, ck)
         if periodic:
             shutil.copyfile(last, os.path.join(self.ckpt_dir, f"ckpt_{iteration:06d}.pt"))
         if iteration == self.stages[self.k]["until"]:
@@ -490,7 +493,7 @@ class Run:
                     ck = self.save(it, periodic=it % run["save_interval"] == 0)
                     plot_curves(self.metrics_path, os.path.join(self.dir, "curves.png"))
                     if finished:
-                        dynawm.save_checkpoint(final, dynawm.slim_checkpoint(ck))
+                        checkpoint.save_checkpoint(final, checkpoint.slim_checkpoint(ck))
                 if out_of_time and it < total:
                     print(f"time limit: {row['wall_s']:.0f} s of training >= runner.max_wall_min "
                           f"{run['max_wall_min']}; saved iteration {it} to {last} and final.pt", file=sys.stderr)

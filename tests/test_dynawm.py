@@ -1,4 +1,5 @@
-"""Unit tests of networks.py and dynawm.py against numbers worked out by hand (no MuJoCo needed)."""
+"""Unit tests of networks.py, dynawm.py and checkpoint.py against numbers worked out by hand (no MuJoCo needed)."""
+import glob
 import math
 import os
 import sys
@@ -8,8 +9,9 @@ import pytest
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import checkpoint as C  # noqa: E402
 import dynawm as D  # noqa: E402
-from env import load_config  # noqa: E402
+from config import load_config  # noqa: E402
 from networks import RunningNorm, WorldModel, DenseLNSwishBlock, PlainResBlock  # noqa: E402
 
 torch.set_num_threads(1)
@@ -18,6 +20,11 @@ SMALL = ["policy.teacher_encoder=[16]", "policy.student_encoder=[16]", "policy.a
          "policy.world_model.width=16", "policy.predictor=[8]", "policy.latent_dim=8", "algorithm.num_steps=4",
          "algorithm.num_epochs=2", "algorithm.num_minibatches=2", "algorithm.student_epochs=2",
          "algorithm.student_minibatches=2"]
+
+
+# each method with the keys it requires (cts, rma and robust: no world model, no momentum target)
+METHODS_OFF = {"dynawm": (), **{m: (f"algorithm.method={m}", "algorithm.world_model=off",
+                                    "algorithm.momentum_target=false") for m in ("cts", "rma", "robust")}}
 
 
 def config(*overrides):
@@ -278,19 +285,59 @@ def test_collect_groups_history_and_timeout_bootstrap():
 
 
 def test_methods_build_the_right_networks():
-    nets = {m: set(make(8, f"algorithm.method={m}", "algorithm.world_model=off",
-                        "algorithm.momentum_target=false")[1].networks()) for m in ("cts", "rma", "robust")}
+    nets = {m: set(make(8, *METHODS_OFF[m])[1].networks()) for m in ("cts", "rma", "robust")}
     assert "student_encoder" in nets["cts"] and "world_model" not in nets["cts"] and "predictor" not in nets["cts"]
     assert "student_encoder" not in nets["rma"] and "teacher_encoder" in nets["rma"]
     assert "teacher_encoder" not in nets["robust"] and "priv_norm" not in nets["robust"]
     full = set(make(8)[1].networks())
     assert {"target_encoder", "predictor", "world_model", "teacher_encoder", "student_encoder"} <= full
-    _, ag, tr = make(8, "algorithm.method=rma", "algorithm.world_model=off", "algorithm.momentum_target=false")
+    _, ag, tr = make(8, *METHODS_OFF["rma"])
     assert not tr.is_student.any() and "student" not in tr.optimizers
     with pytest.raises(ValueError, match="requires algorithm.world_model=off"):
         D.resolve_variant(config("algorithm.method=cts")["algorithm"])
     with pytest.raises(ValueError, match="algorithm.method"):
         D.resolve_variant(config("algorithm.method=sac")["algorithm"])
+
+
+def test_every_variant_updates_with_its_own_losses():
+    # the baselines are Agent variants: collect and update run them alike, each logging the losses it has
+    tags = {}
+    for m in METHODS_OFF:
+        cfg, ag, tr = make(8, *METHODS_OFF[m])
+        logs = tr.update(_rollout(tr, FakeEnv()))
+        assert all(math.isfinite(v) for v in logs.values()), m
+        tags[m] = {k for k in logs if k.startswith("loss_")}
+    assert tags["dynawm"] == {"loss_pred", "loss_ppo_t", "loss_ppo_s", "loss_value", "loss_mse", "loss_moment",
+                              "loss_student"}
+    assert tags["cts"] == {"loss_ppo_t", "loss_ppo_s", "loss_value", "loss_mse", "loss_student"}
+    assert tags["rma"] == tags["robust"] == {"loss_ppo_t", "loss_value"}
+    # robust: PPO trains its history encoder, and the critic sees the history
+    _, ag, tr = make(8, *METHODS_OFF["robust"])
+    assert {id(p) for p in tr.params["ppo"]} == {id(p) for m in (ag.student_encoder, ag.actor) for p in m.parameters()}
+    h = torch.randn(5, H, NUM_OBS)
+    assert torch.equal(ag.value(None, h), ag.critic(h))
+
+
+def test_every_row_of_both_groups_lands_in_a_minibatch():
+    # 8 robots (2 students) x 4 steps: 24 teacher rows, 8 student rows; 16 minibatches. torch.chunk cut the groups
+    # into 12 and 8 pieces, and zip over them stopped after 8: a third of the teacher rows never reached a step.
+    cfg, ag, tr = make(8, "algorithm.num_minibatches=16")
+    buf = _rollout(tr, FakeEnv())
+    D_t, D_s = tr.datasets(buf)
+    assert (len(D_t), len(D_s)) == (24, 8)
+    D_t.obs[:, 0], D_s.obs[:, 0] = torch.arange(24.0), torch.arange(8.0)     # row ids
+    for M, count in ((16, 16), (32, 24), (3, 3)):     # 32: both groups have fewer rows than minibatches
+        mbs = D.minibatches(M, D_t, D_s)
+        assert len(mbs) == count
+        for k, n in ((0, 24), (1, 8)):
+            assert sorted(torch.cat([mb[k].obs[:, 0] for mb in mbs]).tolist()) == list(range(n))
+    # in the update, each PPO step gets 1/M of each group, and every row of both once per epoch
+    seen = []
+    ppo_step = tr.ppo_step
+    tr.ppo_step = lambda mb_t, mb_s, *a: seen.append((len(mb_t), len(mb_s))) or ppo_step(mb_t, mb_s, *a)
+    logs = tr.update(buf)
+    assert len(seen) == 16 * 2 and [sum(n) for n in zip(*seen)] == [24 * 2, 8 * 2]     # num_epochs 2
+    assert all(math.isfinite(v) for v in logs.values())
 
 
 def test_non_finite_loss_names_the_loss():
@@ -306,7 +353,7 @@ def test_non_finite_loss_names_the_loss():
         tr.update(buf)
 
 
-# ------------------------------------------------------------------ checkpoints
+# ------------------------------------------------------------------ checkpoints (checkpoint.py)
 def test_checkpoint_round_trip_and_bad_files(tmp_path):
     cfg, ag, tr = make(8)
     env = FakeEnv()
@@ -314,38 +361,48 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
     layout = [["obs", NUM_OBS]]
     priv_layout = [["proprio", NUM_OBS], ["rest", NUM_PRIV - NUM_OBS]]
     cfg["env"]["observation"]["history_len"] = H
-    ck = D.make_checkpoint(cfg, ag, 3, layout, priv_layout, A, trainer=tr, rng={"torch": torch.get_rng_state()},
+    ck = C.make_checkpoint(cfg, ag, 3, layout, priv_layout, A, trainer=tr, rng={"torch": torch.get_rng_state()},
                            env_state={"a": np.arange(3), "s": np.float64(2.5), "nested": {"b": np.ones(2, bool)}})
     path = str(tmp_path / "c.pt")
-    D.save_checkpoint(path, ck)
+    C.save_checkpoint(path, ck)
     assert not os.path.exists(path + ".tmp")
     raw = torch.load(path, weights_only=True)
     assert set(raw["optimizer"]) == {"ppo", "value", "wm", "student"} and raw["iteration"] == 3
-    assert D.from_saveable(raw["env_state"])["nested"]["b"].dtype == bool
-    cfg2, ag2, _ = D.load_checkpoint(path)
+    assert C.from_saveable(raw["env_state"])["nested"]["b"].dtype == bool
+    cfg2, ag2, _ = C.load_checkpoint(path)
     obs, hist, priv = torch.randn(5, NUM_OBS), torch.randn(5, H, NUM_OBS), torch.randn(5, NUM_PRIV)
     with torch.no_grad():
         assert torch.equal(ag2.act_student(hist, obs), ag.eval().act_student(hist, obs))
         assert torch.equal(ag2.act_teacher(priv, obs), ag.act_teacher(priv, obs))
         assert torch.equal(ag2.target_encoder(hist), ag.target_encoder(hist))
     slim = str(tmp_path / "slim.pt")
-    D.main(["--slim", path, slim])
+    C.main(["--slim", path, slim])
     assert not {"optimizer", "rng", "env_state"} & set(torch.load(slim, weights_only=True))
-    D.load_checkpoint(slim)
+    C.load_checkpoint(slim)
     with pytest.raises(FileNotFoundError, match="not found"):
-        D.load_checkpoint(str(tmp_path / "missing.pt"))
+        C.load_checkpoint(str(tmp_path / "missing.pt"))
     (tmp_path / "text.pt").write_text("not a checkpoint")
     with pytest.raises(ValueError, match="not a DynaWM checkpoint"):
-        D.load_checkpoint(str(tmp_path / "text.pt"))
+        C.load_checkpoint(str(tmp_path / "text.pt"))
     torch.save({"x": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a DynaWM checkpoint"):
-        D.load_checkpoint(str(tmp_path / "other.pt"))
+        C.load_checkpoint(str(tmp_path / "other.pt"))
     bad = dict(raw, obs_layout=[["obs", NUM_OBS + 1]])
     torch.save(bad, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="does not match its config"):
-        D.load_checkpoint(str(tmp_path / "bad.pt"))
+        C.load_checkpoint(str(tmp_path / "bad.pt"))
 
 
+def test_shipped_checkpoints_load():
+    shipped = sorted(glob.glob(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                            "checkpoints", "*.pt")))
+    assert shipped
+    for path in shipped:
+        cfg, ag, ck = C.load_checkpoint(path)
+        assert ck["format_version"] == C.FORMAT_VERSION and set(ag.networks()) == set(ck["model"]), path
+
+
+# ------------------------------------------------------------------ reference-hop aids (not in the paper)
 def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
     mean = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
     ref = torch.tensor([[float("nan"), 1.0], [float("nan"), 6.0]])

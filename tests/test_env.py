@@ -1,4 +1,4 @@
-"""Tests of robot.xml and env.py against hand-worked numbers."""
+"""Tests of robot.xml, env.py, terrain.py, stair_aids.py and config.py against hand-worked numbers."""
 
 import math
 
@@ -6,11 +6,14 @@ import mujoco
 import numpy as np
 import pytest
 
+import config as C
 import env as E
+import stair_aids as SA
+import terrain as TR
 
 
 def make_env(n=8, seed=0, overrides=(), lanes=None):
-    cfg = E.load_config(None, overrides)["env"]
+    cfg = C.load_config(None, overrides)["env"]
     if lanes is not None:
         cfg["terrain"]["stairs"]["lanes"] = lanes
     return E.WheelLeggedEnv(cfg, n, seed=seed)
@@ -24,6 +27,9 @@ HOP_REF = ("env.rewards.hop_ref_zones=[0.2,0.1,0.04]", "env.rewards.hop_ref_knee
            "env.control.leg_action_scale=0.25")
 
 
+# ----------------------------------------------------------------------------------------------
+# env.py: robot model, observations, Table III rewards, resets, randomization, state
+# ----------------------------------------------------------------------------------------------
 def test_model_names_and_order():
     m = mujoco.MjModel.from_xml_path(E.ROBOT_XML)
     joints = [m.joint(i).name for i in range(m.njnt)]
@@ -82,185 +88,6 @@ def test_reward_terms_on_hand_built_state():
     assert e._reward_torques() == pytest.approx([800.0, 800.0])
 
 
-def test_stairs_air_time_pays_flight_on_stairs_up_tiles_only():
-    # curriculum grid of 7 columns: robot i is on column i % 7; columns 2 and 3 are stairs_up
-    e = make_env(7, overrides=("env.rewards.scales.stairs_air_time=100.0",))
-    e.reset()
-    assert e.on_stairs_up.tolist() == [False, False, True, True, False, False, False]
-    assert "stairs_air_time" in e.reward_terms
-    e.commands[:, 0] = 0.5
-    e.commands[3, 0] = 0.05          # below the 0.1 m/s command gate
-    # left wheel: 0.40 s of flight ends now -> pays 0.40 - 0.15 = 0.25; right wheel: 0.70 s -> capped at 0.35
-    e.touchdown_air_time = np.tile([0.40, 0.70], (7, 1))
-    assert e._reward_stairs_air_time() == pytest.approx([0, 0, 0.60, 0, 0, 0, 0])
-    e.touchdown_air_time[:] = 0.10   # short hops pay nothing (no negative part)
-    assert e._reward_stairs_air_time() == pytest.approx(np.zeros(7))
-
-
-def test_stepping_aids_everywhere_pay_on_every_tile_and_a_bad_value_is_refused():
-    e = make_env(7, overrides=("env.rewards.scales.stairs_air_time=100.0", "env.rewards.stepping_aids_where=everywhere"))
-    e.reset()
-    e.commands[:, 0] = 0.5
-    e.commands[3, 0] = 0.05          # the command gate still holds
-    e.touchdown_air_time = np.tile([0.40, 0.70], (7, 1))     # 0.25 + 0.35 per robot, as above
-    assert e._reward_stairs_air_time() == pytest.approx([0.60, 0.60, 0.60, 0, 0.60, 0.60, 0.60])
-    with pytest.raises(E.ConfigError, match="stepping_aids_where"):
-        make_env(2, overrides=("env.rewards.stepping_aids_where=flat",))
-
-
-def test_stairs_clearance_pays_lifted_wheel_height_on_stairs_up_tiles():
-    e = make_env(7, overrides=("env.rewards.scales.stairs_clearance=3.0",))
-    e.reset()
-    assert e.wheel_radius == pytest.approx(0.127)
-    e.commands[:, 0] = 0.5
-    col = 2                                             # robot 2 is on a stairs-up tile
-    x, y = e.env_origins[col, :2]                       # the flat spawn platform at the tile centre
-    ground = float(e.terrain.height_at(np.array(x), np.array(y)))
-    # left wheel lifted 0.05 m (pays 0.05 / 0.2), right wheel 0.30 m (capped at 1); robot 3 on the ground
-    e.wheel_pos_w[col] = [[x, y + 0.14, ground + 0.127 + 0.05], [x, y - 0.14, ground + 0.127 + 0.30]]
-    e.wheel_contact[col] = False
-    e.wheel_contact[3] = True
-    r = e._reward_stairs_clearance()
-    assert r[col] == pytest.approx(1.25)
-    assert r[3] == 0.0 and r[[0, 1, 4, 5, 6]].tolist() == [0.0] * 5     # in contact / not a stairs-up tile
-
-
-def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed():
-    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_clearance=3.0"), lanes=[LANE])
-    e.reset()
-    assert e.on_stairs_up.all()                  # a stairs-practice stage: every lane climbs
-    # lane: first riser at run_up 2.0 m, top at 2.0 + 10 x 0.32 = 5.2 m; bases before, at 3.6 m (half) and past
-    e.base_pos[:, 0] = [1.0, 3.6, 7.0]
-    assert e._episode_stats(np.arange(3))["stairs_climbed"] == pytest.approx((0.0 + 0.5 + 1.0) / 3)
-    c = make_env(7)
-    c.reset()
-    assert "stairs_climbed" not in c._episode_stats(np.arange(7))   # curriculum: distance moves levels instead
-
-
-def test_stairs_climb_pays_new_height_under_both_wheels_once():
-    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_climb=1.0"), lanes=[LANE])
-    e.reset()
-    x0 = np.broadcast_to(e.stairs_start_x, (3,))             # the first 0.16 m riser of each robot's lane
-    ground = e._ground_under_wheels()
-    assert e.climb_best == pytest.approx(ground)              # the ratchet starts at the spawn ground
-    e.commands[:, 0] = 0.5
-    # robot 0: both wheels over tread 1 (+0.16 m); robot 1: one wheel still before the riser; robot 2: over
-    # tread 2 (+0.32 m) but already credited with it
-    e.wheel_pos_w[0, :, 0] = x0[0] + 0.1
-    e.wheel_pos_w[1, :, 0] = [x0[1] + 0.1, x0[1] - 0.1]
-    e.wheel_pos_w[2, :, 0] = x0[2] + 0.4
-    e.climb_best[2] = ground[2] + 0.32
-    assert e._reward_stairs_climb() == pytest.approx([0.16 / e.dt, 0.0, 0.0])
-    e.commands[0, 0] = 0.05                                   # the command gate of the aids
-    assert e._reward_stairs_climb()[0] == 0.0
-    # the step moves the ratchet up to the ground under the wheels, never down
-    e.reset()
-    e.climb_best[:] = -1.0
-    e.step(np.zeros((3, 8), np.float32))
-    assert e.climb_best == pytest.approx(e._ground_under_wheels())
-
-
-def test_riser_distance_and_the_reference_hop_on_a_box_lane():
-    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_hop_ref=2.0", *HOP_REF), lanes=[LANE])
-    e.reset()
-    e.commands[:, 0] = 0.5
-    e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]                 # heading +x, up the lane
-    y = e.base_pos[:, 1].copy()
-    r = e.wheel_radius
-    # first riser (0.16 m) at x = run_up = 2.0 m. Robot 0: left wheel's front 0.10 m before it; right wheel's
-    # centre 0.05 m before it (front 0.077 m over the riser). Robot 1 far back, robot 2 on the first tread.
-    e.wheel_pos_w[0] = [[2.0 - r - 0.10, y[0] + 0.14, r], [2.0 - 0.05, y[0] - 0.14, r + 0.02]]
-    e.wheel_pos_w[1] = [[1.0, y[1] + 0.14, r], [1.0, y[1] - 0.14, r]]
-    e.wheel_pos_w[2] = [[2.1, y[2] + 0.14, 0.16 + r], [2.1, y[2] - 0.14, 0.16 + r]]
-    d = e.riser_distance(0.2, 0.03)
-    # the 1 cm height map puts the riser face within one sample (0.01 m) past x = 2.0
-    assert 0.10 - 1e-9 <= d[0, 0] <= 0.11 + 1e-9 and -0.077 - 1e-9 <= d[0, 1] <= -0.067 + 1e-9
-    assert np.isinf(d[1]).all()                            # no riser within 0.2 m
-    # on the tread the ground is 0.16 m: the next riser (0.32 m) is 2.32 - 2.1 - r = 0.093 m ahead
-    assert ((0.093 - 1e-9 <= d[2]) & (d[2] <= 0.103 + 1e-9)).all()
-    e.wheel_pos_w[2, :, 0] = 1.0                         # robot 2 back on the run-up: no riser, no aid
-    # zones [0.2, 0.1, 0.04]: d 0.10-0.11 is the extension (q_ref 0.6, at d <= 0.1) or the crouch (1.6);
-    # place the left wheel at 0.15 (crouch, q_ref 1.6) to stay clear of the edge. Right: tuck, q_ref 2.2.
-    e.wheel_pos_w[0, 0, 0] = 2.0 - r - 0.15
-    e.joint_pos[:, 2] = 1.6 - 0.15                       # knee_L 0.15 rad short of the crouch reference
-    e.joint_pos[:, 6] = 2.2                              # knee_R on the tuck reference
-    assert e._reward_stairs_hop_ref() == pytest.approx([1.0 + math.exp(-0.25), 0.0, 0.0])
-    e.commands[0, 0] = 0.05                              # not told to drive: no aid
-    assert e._reward_stairs_hop_ref()[0] == 0.0
-
-
-def test_hop_reference_zones_and_actions():
-    # zones [0.2, 0.1, 0.04] m, knee [1.6, 0.6, 2.2] rad
-    d = np.array([0.25, 0.15, 0.07, 0.0, -0.2, np.inf])
-    q = E.hop_reference(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2])
-    assert np.isnan(q[[0, 5]]).all() and q[1:5].tolist() == [1.6, 0.6, 2.2, 2.2]
-    # as actions: default knee 1.0 / hip -0.5, 0.25 rad per unit; knee (q - 1) / 0.25, hip (-q / 2 + 0.5) / 0.25
-    e = make_env(2, overrides=("env.terrain.mode=stairs", *HOP_REF), lanes=[LANE])
-    e.reset()
-    e.commands[:, 0] = 0.5
-    e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]
-    y, r = e.base_pos[:, 1].copy(), e.wheel_radius
-    # robot 0: left wheel's front 0.15 m before the first riser (x = 2.0 m), right 0.30 m; robot 1 far back
-    e.wheel_pos_w[0] = [[2.0 - r - 0.15, y[0] + 0.14, r], [2.0 - r - 0.30, y[0] - 0.14, r]]
-    e.wheel_pos_w[1] = [[1.0, y[1] + 0.14, r], [1.0, y[1] - 0.14, r]]
-    a = e.hop_ref_actions()
-    # the leading (left) wheel sets both legs: crouch, knee 1.6
-    assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-1.2, -1.2])
-    assert np.isnan(a[0, [0, 3, 4, 7]]).all() and np.isnan(a[1]).all()
-    # a lean of 0.1 rad in the crouch zone: hip (-1.6 / 2 + 0.1 + 0.5) / 0.25 = -0.8, knee unchanged
-    e.cfg["rewards"]["hop_ref_lean"] = [0.1, 0.2, 0.3]
-    a = e.hop_ref_actions()
-    assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-0.8, -0.8])
-    e.commands[0, 0] = 0.0                               # not told to drive: no reference
-    assert np.isnan(e.hop_ref_actions()[0]).all()
-
-
-def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
-    over = FLAT + ("env.randomization.enabled=false", "env.termination.stall_time_s=0.99",
-                   "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0",
-                   "env.rewards.scales.stall=-1500.0")
-    e = make_env(2, overrides=over)
-    e.reset()
-    e.commands[:, 0] = [0.5, 0.05]             # robot 1 is below the 0.1 m/s gate: never a stall
-    e.step(np.zeros((2, 8), np.float32))
-    assert e.stall_timer.tolist() == [pytest.approx(0.02), 0.0]    # the gated robot's clock stays at 0
-    e.stall_timer[:] = 0.98                   # 0.98 s without moving; one more step (0.02 s) passes 0.99 s
-    e.stall_timer[1] = 0.0
-    _, _, done, info = e.step(np.zeros((2, 8), np.float32))
-    assert done.tolist() == [True, False] and not info["time_outs"].any()
-    # the stall term (weight -1500 here) paid robot 0 its penalty, -1500 x 0.02 s = -30, at that step
-    assert info["episode"]["rew_stall"] == pytest.approx(-30.0 / (2 * 0.02))   # per s of its 2-step episode
-    assert e.stall_timer[0] == 0.0            # reset with the robot
-    # moving stall_distance restarts the clock from the new position
-    e.stall_timer[:] = 0.9
-    anchor = e.stall_anchor.copy()
-    e.base_pos[0, :2] = anchor[0] + [0.15, 0.15]    # 0.21 m away
-    e.commands[:, 0] = 0.5
-    e._update_stall_timer()
-    assert e.stall_timer.tolist() == [0.0, pytest.approx(0.92)]
-    assert e.stall_anchor[0] == pytest.approx(anchor[0] + 0.15) and e.stall_anchor[1] == pytest.approx(anchor[1])
-    assert make_env(1, overrides=FLAT).cfg["termination"]["stall_time_s"] == 0.0   # off by default (the paper)
-
-
-def test_wheel_air_time_counts_flight_and_touchdown():
-    e = make_env(2, overrides=FLAT + ("env.randomization.enabled=false",))
-    e.reset()
-    assert "stairs_air_time" not in e.reward_terms      # weight 0 (the paper): neither computed nor logged
-    lift = np.zeros((2, 8), np.float32)
-    lift[0, 1], lift[0, 2] = -2.0, 4.0                    # robot 0 folds its left leg: hip up, knee in
-    flew = 0
-    for _ in range(10):
-        e.step(lift)
-        flew += not e.wheel_contact[0, 0]
-    assert flew >= 3 and e.wheel_contact[1].all()
-    assert e.wheel_air_time[0, 0] == pytest.approx(flew * 0.02) and e.wheel_air_time[1].max() == 0.0
-    for _ in range(50):
-        e.step(np.zeros((2, 8), np.float32))
-        if e.touchdown_air_time[0, 0] > 0:
-            break
-    assert e.touchdown_air_time[0, 0] >= flew * 0.02 - 1e-9 and e.wheel_air_time[0, 0] == 0.0
-
-
 def test_total_reward_is_weighted_sum_of_logged_terms():
     e = make_env(4, overrides=FLAT + ("env.randomization.enabled=false",))
     e.reset()
@@ -281,51 +108,16 @@ def test_total_reward_is_weighted_sum_of_logged_terms():
         assert step_terms[:, k] == pytest.approx(expect, rel=1e-9)
 
 
-def test_stair_lane_exact_riser_and_tread():
-    lanes = [dict(LANE, tread=t, riser=h) for t in (0.26, 0.32, 0.35) for h in (0.12, 0.20)]
-    e = make_env(len(lanes), overrides=("env.terrain.mode=stairs",), lanes=lanes)
-    T = e.terrain
-    for i, lane in enumerate(lanes):
-        prof = T.heights[:, int(round((T.lane_y[i] - T.y0) / T.hs))]
-        jumps = np.flatnonzero(np.abs(np.diff(prof)) > 1e-6)
-        assert len(jumps) == 10
-        assert np.diff(prof)[jumps] == pytest.approx(np.full(10, lane["riser"]), abs=1e-6)
-        assert np.diff(jumps) * T.hs == pytest.approx(np.full(9, lane["tread"]), abs=1e-9)
-        assert prof.max() == pytest.approx(10 * lane["riser"], abs=1e-5)
-    assert e.stairs_top_x[1] == pytest.approx(2.0 + 10 * 0.26)
-
-
 def test_every_stairs_lane_trains_both_groups():
     """6 lanes and 1 student in 4: "i % 4 == 0" put students on lanes 0, 2, 4 only; now 2 of 8 on each."""
     import dynawm as D
     lanes = [dict(LANE, riser=h, num_steps=2) for h in (0.06, 0.08, 0.10, 0.12, 0.14, 0.16)]
     e = make_env(48, overrides=("env.terrain.mode=stairs",), lanes=lanes)
-    cfg = E.load_config(None, ())
+    cfg = C.load_config(None, ())
     tr = D.DynaWM(D.Agent(cfg, e.num_obs, e.num_privileged, e.history_len, e.num_actions), cfg, e.num_envs, "cpu")
     students = tr.is_student.numpy()
     assert np.bincount(e.terrain_type[students], minlength=6).tolist() == [2] * 6
     assert np.bincount(e.terrain_type[~students], minlength=6).tolist() == [6] * 6
-
-
-def test_curriculum_stairs_tile_exact():
-    e = make_env(6)
-    T = e.terrain
-    cfg = e.cfg["terrain"]
-    col = cfg["types"].index("stairs_down")
-    for level in (0, 9):
-        step = cfg["step_height"][0] + (cfg["step_height"][1] - cfg["step_height"][0]) * level / 9
-        assert T.labels[level, col] == pytest.approx(step)
-        ox, oy, _ = T.origins[level, col]
-        n = int(round(cfg["tile_size"] / T.hs))
-        ix = int(round((ox - T.x0) / T.hs))
-        iy0 = int(round((oy - T.y0) / T.hs)) - n // 2
-        prof = T.heights[ix, iy0:iy0 + n]   # a line across the tile through its centre
-        d = np.diff(prof)
-        jumps = np.flatnonzero(np.abs(d) > 1e-6)
-        assert np.abs(d[jumps]) == pytest.approx(np.full(len(jumps), step), abs=1e-5)
-        inner = np.diff(jumps)[np.diff(jumps) < 10]      # treads, not the centre platform
-        assert inner * T.hs == pytest.approx(np.full(len(inner), cfg["step_tread"]))
-    assert T.labels[:, cfg["types"].index("flat")] == pytest.approx(np.zeros(10))
 
 
 def test_no_nan_after_many_random_steps():
@@ -413,6 +205,28 @@ def test_state_dict_resumes_exactly():
         make_env(6, seed=2).load_state_dict(state)
 
 
+def test_state_dict_keys_are_the_checkpoint_format():
+    # the keys that checkpoints' env_state holds; the stair aids' four came later: a state without them loads
+    # and leaves them at their reset values, a state without any other key is refused
+    e = make_env(2, overrides=FLAT)
+    e.reset()
+    state = e.state_dict()
+    assert list(state) == [
+        "commands", "actions", "last_actions", "last_last_actions", "last_joint_vel", "last_base_vel_w", "torques",
+        "episode_step", "command_timer", "heading_cmd", "episode_sums", "commanded_distance", "obs_history",
+        "friction", "restitution", "added_mass", "com_offset", "motor_strength", "kp_factor", "kd_factor",
+        "terrain_level", "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer",
+        "climb_best", "sim", "terrain_checksum", "rng", "last_obs", "num_envs"]
+    state["stall_timer"][:] = 0.5               # state_dict holds copies
+    e.load_state_dict(state)
+    assert e.stall_timer.tolist() == [0.5, 0.5]
+    e.reset()
+    e.load_state_dict({k: v for k, v in state.items() if k not in SA.StairAids.STATE_ARRAYS})
+    assert e.stall_timer.tolist() == [0.0, 0.0]
+    with pytest.raises(ValueError, match="lacks 'commands'"):
+        e.load_state_dict({k: v for k, v in state.items() if k != "commands"})
+
+
 def test_unstable_simulation_is_reset_and_counted():
     a, b = make_env(4, overrides=FLAT), make_env(4, overrides=FLAT)
     for e in (a, b):
@@ -430,38 +244,11 @@ def test_unstable_simulation_is_reset_and_counted():
     assert np.abs(a._qvel[2]).max() < 1.0      # back at rest
 
 
-def test_bad_config_is_an_error_naming_the_key():
-    with pytest.raises(E.ConfigError, match="env.terrain.foo"):
-        E.load_config(None, ["env.terrain.foo=1"])
-    with pytest.raises(E.ConfigError, match="env.randomization.friction"):
-        E.load_config(None, ["env.randomization.friction=[1.5, 0.2]"])
-    with pytest.raises(E.ConfigError, match="env.rewards.scales.bogus"):
-        E.WheelLeggedEnv({"rewards": {"scales": {"bogus": 1.0}}}, 2)
-    with pytest.raises(E.ConfigError, match="lanes\\[0\\]"):
-        make_env(2, overrides=("env.terrain.mode=stairs",), lanes=[{"tread": 0.3}])
-    with pytest.raises(E.ConfigError, match="not of the form"):
-        E.apply_overrides({}, ["novalue"])
-
-
 def test_restitution_mapping():
     # e = 0 is a critically damped contact; e/2 = 0.5 rebounds: z = ln 2 / sqrt(pi^2 + ln^2 2)
     z = E.restitution_to_dampratio(np.array([0.0, 1.0]))
     assert z[0] == pytest.approx(1.0, abs=1e-2)
     assert z[1] == pytest.approx(math.log(2) / math.sqrt(math.pi ** 2 + math.log(2) ** 2))
-
-
-def test_stairs_boxes_match_the_height_map():
-    lanes = [dict(LANE, tread=0.35, riser=0.18, num_steps=3, lip=0.01)]
-    e = make_env(1, overrides=("env.terrain.mode=stairs",), lanes=lanes)
-    m, T = e.model, e.terrain
-    assert m.ngeom == len(e.robot_geoms) + 1 + 3 * 2     # robot, ground plane, 3 steps + 3 lips
-    # every step box's top face is the height map's plateau at its centre
-    for k in range(3):
-        g = m.geom(f"step{2 * k}")
-        x, y, top = g.pos[0], g.pos[1], g.pos[2] + g.size[2]
-        assert top == pytest.approx(0.18 * (k + 1))
-        assert T.height_at(np.array([x]), np.array([y]))[0] == pytest.approx(top, abs=1e-6)
-        assert g.pos[0] - g.size[0] == pytest.approx(2.0 + 0.35 * k)     # the riser sits at its edge
 
 
 def test_heading_command_steers_with_clipped_gain():
@@ -500,6 +287,240 @@ def test_terrain_level_by_type_pools_repeated_columns():
     assert list(by_type) == list(dict.fromkeys(types))
 
 
+# ----------------------------------------------------------------------------------------------
+# stair_aids.py: stepping-aid rewards, the reference hop, the stall termination (not in the paper)
+# ----------------------------------------------------------------------------------------------
+def test_stairs_air_time_pays_flight_on_stairs_up_tiles_only():
+    # curriculum grid of 7 columns: robot i is on column i % 7; columns 2 and 3 are stairs_up
+    e = make_env(7, overrides=("env.rewards.scales.stairs_air_time=100.0",))
+    e.reset()
+    assert e.aids.on_stairs_up.tolist() == [False, False, True, True, False, False, False]
+    assert "stairs_air_time" in e.reward_terms
+    e.commands[:, 0] = 0.5
+    e.commands[3, 0] = 0.05          # below the 0.1 m/s command gate
+    # left wheel: 0.40 s of flight ends now -> pays 0.40 - 0.15 = 0.25; right wheel: 0.70 s -> capped at 0.35
+    e.aids.touchdown_air_time = np.tile([0.40, 0.70], (7, 1))
+    assert e.aids._reward_stairs_air_time() == pytest.approx([0, 0, 0.60, 0, 0, 0, 0])
+    e.aids.touchdown_air_time[:] = 0.10   # short hops pay nothing (no negative part)
+    assert e.aids._reward_stairs_air_time() == pytest.approx(np.zeros(7))
+
+
+def test_stepping_aids_everywhere_pay_on_every_tile_and_a_bad_value_is_refused():
+    e = make_env(7, overrides=("env.rewards.scales.stairs_air_time=100.0", "env.rewards.stepping_aids_where=everywhere"))
+    e.reset()
+    e.commands[:, 0] = 0.5
+    e.commands[3, 0] = 0.05          # the command gate still holds
+    e.aids.touchdown_air_time = np.tile([0.40, 0.70], (7, 1))     # 0.25 + 0.35 per robot, as above
+    assert e.aids._reward_stairs_air_time() == pytest.approx([0.60, 0.60, 0.60, 0, 0.60, 0.60, 0.60])
+    with pytest.raises(C.ConfigError, match="stepping_aids_where"):
+        make_env(2, overrides=("env.rewards.stepping_aids_where=flat",))
+
+
+def test_stairs_clearance_pays_lifted_wheel_height_on_stairs_up_tiles():
+    e = make_env(7, overrides=("env.rewards.scales.stairs_clearance=3.0",))
+    e.reset()
+    assert e.wheel_radius == pytest.approx(0.127)
+    e.commands[:, 0] = 0.5
+    col = 2                                             # robot 2 is on a stairs-up tile
+    x, y = e.env_origins[col, :2]                       # the flat spawn platform at the tile centre
+    ground = float(e.terrain.height_at(np.array(x), np.array(y)))
+    # left wheel lifted 0.05 m (pays 0.05 / 0.2), right wheel 0.30 m (capped at 1); robot 3 on the ground
+    e.wheel_pos_w[col] = [[x, y + 0.14, ground + 0.127 + 0.05], [x, y - 0.14, ground + 0.127 + 0.30]]
+    e.wheel_contact[col] = False
+    e.wheel_contact[3] = True
+    r = e.aids._reward_stairs_clearance()
+    assert r[col] == pytest.approx(1.25)
+    assert r[3] == 0.0 and r[[0, 1, 4, 5, 6]].tolist() == [0.0] * 5     # in contact / not a stairs-up tile
+
+
+def test_stairs_mode_pays_the_aids_on_every_lane_and_logs_the_fraction_climbed():
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_clearance=3.0"), lanes=[LANE])
+    e.reset()
+    assert e.aids.on_stairs_up.all()                  # a stairs-practice stage: every lane climbs
+    # lane: first riser at run_up 2.0 m, top at 2.0 + 10 x 0.32 = 5.2 m; bases before, at 3.6 m (half) and past
+    e.base_pos[:, 0] = [1.0, 3.6, 7.0]
+    assert e._episode_stats(np.arange(3))["stairs_climbed"] == pytest.approx((0.0 + 0.5 + 1.0) / 3)
+    c = make_env(7)
+    c.reset()
+    assert "stairs_climbed" not in c._episode_stats(np.arange(7))   # curriculum: distance moves levels instead
+
+
+def test_stairs_climb_pays_new_height_under_both_wheels_once():
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_climb=1.0"), lanes=[LANE])
+    e.reset()
+    x0 = np.broadcast_to(e.stairs_start_x, (3,))             # the first 0.16 m riser of each robot's lane
+    ground = e.aids._ground_under_wheels()
+    assert e.aids.climb_best == pytest.approx(ground)              # the ratchet starts at the spawn ground
+    e.commands[:, 0] = 0.5
+    # robot 0: both wheels over tread 1 (+0.16 m); robot 1: one wheel still before the riser; robot 2: over
+    # tread 2 (+0.32 m) but already credited with it
+    e.wheel_pos_w[0, :, 0] = x0[0] + 0.1
+    e.wheel_pos_w[1, :, 0] = [x0[1] + 0.1, x0[1] - 0.1]
+    e.wheel_pos_w[2, :, 0] = x0[2] + 0.4
+    e.aids.climb_best[2] = ground[2] + 0.32
+    assert e.aids._reward_stairs_climb() == pytest.approx([0.16 / e.dt, 0.0, 0.0])
+    e.commands[0, 0] = 0.05                                   # the command gate of the aids
+    assert e.aids._reward_stairs_climb()[0] == 0.0
+    # the step moves the ratchet up to the ground under the wheels, never down
+    e.reset()
+    e.aids.climb_best[:] = -1.0
+    e.step(np.zeros((3, 8), np.float32))
+    assert e.aids.climb_best == pytest.approx(e.aids._ground_under_wheels())
+
+
+def test_riser_distance_and_the_reference_hop_on_a_box_lane():
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.rewards.scales.stairs_hop_ref=2.0", *HOP_REF), lanes=[LANE])
+    e.reset()
+    e.commands[:, 0] = 0.5
+    e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]                 # heading +x, up the lane
+    y = e.base_pos[:, 1].copy()
+    r = e.wheel_radius
+    # first riser (0.16 m) at x = run_up = 2.0 m. Robot 0: left wheel's front 0.10 m before it; right wheel's
+    # centre 0.05 m before it (front 0.077 m over the riser). Robot 1 far back, robot 2 on the first tread.
+    e.wheel_pos_w[0] = [[2.0 - r - 0.10, y[0] + 0.14, r], [2.0 - 0.05, y[0] - 0.14, r + 0.02]]
+    e.wheel_pos_w[1] = [[1.0, y[1] + 0.14, r], [1.0, y[1] - 0.14, r]]
+    e.wheel_pos_w[2] = [[2.1, y[2] + 0.14, 0.16 + r], [2.1, y[2] - 0.14, 0.16 + r]]
+    d = e.aids.riser_distance(0.2, 0.03)
+    # the 1 cm height map puts the riser face within one sample (0.01 m) past x = 2.0
+    assert 0.10 - 1e-9 <= d[0, 0] <= 0.11 + 1e-9 and -0.077 - 1e-9 <= d[0, 1] <= -0.067 + 1e-9
+    assert np.isinf(d[1]).all()                            # no riser within 0.2 m
+    # on the tread the ground is 0.16 m: the next riser (0.32 m) is 2.32 - 2.1 - r = 0.093 m ahead
+    assert ((0.093 - 1e-9 <= d[2]) & (d[2] <= 0.103 + 1e-9)).all()
+    e.wheel_pos_w[2, :, 0] = 1.0                         # robot 2 back on the run-up: no riser, no aid
+    # zones [0.2, 0.1, 0.04]: d 0.10-0.11 is the extension (q_ref 0.6, at d <= 0.1) or the crouch (1.6);
+    # place the left wheel at 0.15 (crouch, q_ref 1.6) to stay clear of the edge. Right: tuck, q_ref 2.2.
+    e.wheel_pos_w[0, 0, 0] = 2.0 - r - 0.15
+    e.joint_pos[:, 2] = 1.6 - 0.15                       # knee_L 0.15 rad short of the crouch reference
+    e.joint_pos[:, 6] = 2.2                              # knee_R on the tuck reference
+    assert e.aids._reward_stairs_hop_ref() == pytest.approx([1.0 + math.exp(-0.25), 0.0, 0.0])
+    e.commands[0, 0] = 0.05                              # not told to drive: no aid
+    assert e.aids._reward_stairs_hop_ref()[0] == 0.0
+
+
+def test_hop_reference_zones_and_actions():
+    # zones [0.2, 0.1, 0.04] m, knee [1.6, 0.6, 2.2] rad
+    d = np.array([0.25, 0.15, 0.07, 0.0, -0.2, np.inf])
+    q = SA.hop_reference(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2])
+    assert np.isnan(q[[0, 5]]).all() and q[1:5].tolist() == [1.6, 0.6, 2.2, 2.2]
+    # as actions: default knee 1.0 / hip -0.5, 0.25 rad per unit; knee (q - 1) / 0.25, hip (-q / 2 + 0.5) / 0.25
+    e = make_env(2, overrides=("env.terrain.mode=stairs", *HOP_REF), lanes=[LANE])
+    e.reset()
+    e.commands[:, 0] = 0.5
+    e.base_quat[:] = [1.0, 0.0, 0.0, 0.0]
+    y, r = e.base_pos[:, 1].copy(), e.wheel_radius
+    # robot 0: left wheel's front 0.15 m before the first riser (x = 2.0 m), right 0.30 m; robot 1 far back
+    e.wheel_pos_w[0] = [[2.0 - r - 0.15, y[0] + 0.14, r], [2.0 - r - 0.30, y[0] - 0.14, r]]
+    e.wheel_pos_w[1] = [[1.0, y[1] + 0.14, r], [1.0, y[1] - 0.14, r]]
+    a = e.hop_ref_actions()
+    # the leading (left) wheel sets both legs: crouch, knee 1.6
+    assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-1.2, -1.2])
+    assert np.isnan(a[0, [0, 3, 4, 7]]).all() and np.isnan(a[1]).all()
+    # a lean of 0.1 rad in the crouch zone: hip (-1.6 / 2 + 0.1 + 0.5) / 0.25 = -0.8, knee unchanged
+    e.cfg["rewards"]["hop_ref_lean"] = [0.1, 0.2, 0.3]
+    a = e.hop_ref_actions()
+    assert a[0, [2, 6]] == pytest.approx([2.4, 2.4]) and a[0, [1, 5]] == pytest.approx([-0.8, -0.8])
+    e.commands[0, 0] = 0.0                               # not told to drive: no reference
+    assert np.isnan(e.hop_ref_actions()[0]).all()
+
+
+def test_stall_termination_ends_robots_that_do_not_move_when_told_to():
+    over = FLAT + ("env.randomization.enabled=false", "env.termination.stall_time_s=0.99",
+                   "env.termination.stall_distance=0.2", "env.commands.resample_time_s=100.0",
+                   "env.rewards.scales.stall=-1500.0")
+    e = make_env(2, overrides=over)
+    e.reset()
+    e.commands[:, 0] = [0.5, 0.05]             # robot 1 is below the 0.1 m/s gate: never a stall
+    e.step(np.zeros((2, 8), np.float32))
+    assert e.aids.stall_timer.tolist() == [pytest.approx(0.02), 0.0]    # the gated robot's clock stays at 0
+    e.aids.stall_timer[:] = 0.98                   # 0.98 s without moving; one more step (0.02 s) passes 0.99 s
+    e.aids.stall_timer[1] = 0.0
+    _, _, done, info = e.step(np.zeros((2, 8), np.float32))
+    assert done.tolist() == [True, False] and not info["time_outs"].any()
+    # the stall term (weight -1500 here) paid robot 0 its penalty, -1500 x 0.02 s = -30, at that step
+    assert info["episode"]["rew_stall"] == pytest.approx(-30.0 / (2 * 0.02))   # per s of its 2-step episode
+    assert e.aids.stall_timer[0] == 0.0            # reset with the robot
+    # moving stall_distance restarts the clock from the new position
+    e.aids.stall_timer[:] = 0.9
+    anchor = e.aids.stall_anchor.copy()
+    e.base_pos[0, :2] = anchor[0] + [0.15, 0.15]    # 0.21 m away
+    e.commands[:, 0] = 0.5
+    e.aids._update_stall_timer()
+    assert e.aids.stall_timer.tolist() == [0.0, pytest.approx(0.92)]
+    assert e.aids.stall_anchor[0] == pytest.approx(anchor[0] + 0.15) and e.aids.stall_anchor[1] == pytest.approx(anchor[1])
+    assert make_env(1, overrides=FLAT).cfg["termination"]["stall_time_s"] == 0.0   # off by default (the paper)
+
+
+def test_wheel_air_time_counts_flight_and_touchdown():
+    e = make_env(2, overrides=FLAT + ("env.randomization.enabled=false",))
+    e.reset()
+    assert "stairs_air_time" not in e.reward_terms      # weight 0 (the paper): neither computed nor logged
+    lift = np.zeros((2, 8), np.float32)
+    lift[0, 1], lift[0, 2] = -2.0, 4.0                    # robot 0 folds its left leg: hip up, knee in
+    flew = 0
+    for _ in range(10):
+        e.step(lift)
+        flew += not e.wheel_contact[0, 0]
+    assert flew >= 3 and e.wheel_contact[1].all()
+    assert e.aids.wheel_air_time[0, 0] == pytest.approx(flew * 0.02) and e.aids.wheel_air_time[1].max() == 0.0
+    for _ in range(50):
+        e.step(np.zeros((2, 8), np.float32))
+        if e.aids.touchdown_air_time[0, 0] > 0:
+            break
+    assert e.aids.touchdown_air_time[0, 0] >= flew * 0.02 - 1e-9 and e.aids.wheel_air_time[0, 0] == 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# terrain.py: stairs lanes, curriculum tiles, collision geometry, flat world
+# ----------------------------------------------------------------------------------------------
+def test_stair_lane_exact_riser_and_tread():
+    lanes = [dict(LANE, tread=t, riser=h) for t in (0.26, 0.32, 0.35) for h in (0.12, 0.20)]
+    e = make_env(len(lanes), overrides=("env.terrain.mode=stairs",), lanes=lanes)
+    T = e.terrain
+    for i, lane in enumerate(lanes):
+        prof = T.heights[:, int(round((T.lane_y[i] - T.y0) / T.hs))]
+        jumps = np.flatnonzero(np.abs(np.diff(prof)) > 1e-6)
+        assert len(jumps) == 10
+        assert np.diff(prof)[jumps] == pytest.approx(np.full(10, lane["riser"]), abs=1e-6)
+        assert np.diff(jumps) * T.hs == pytest.approx(np.full(9, lane["tread"]), abs=1e-9)
+        assert prof.max() == pytest.approx(10 * lane["riser"], abs=1e-5)
+    assert e.stairs_top_x[1] == pytest.approx(2.0 + 10 * 0.26)
+
+
+def test_curriculum_stairs_tile_exact():
+    e = make_env(6)
+    T = e.terrain
+    cfg = e.cfg["terrain"]
+    col = cfg["types"].index("stairs_down")
+    for level in (0, 9):
+        step = cfg["step_height"][0] + (cfg["step_height"][1] - cfg["step_height"][0]) * level / 9
+        assert T.labels[level, col] == pytest.approx(step)
+        ox, oy, _ = T.origins[level, col]
+        n = int(round(cfg["tile_size"] / T.hs))
+        ix = int(round((ox - T.x0) / T.hs))
+        iy0 = int(round((oy - T.y0) / T.hs)) - n // 2
+        prof = T.heights[ix, iy0:iy0 + n]   # a line across the tile through its centre
+        d = np.diff(prof)
+        jumps = np.flatnonzero(np.abs(d) > 1e-6)
+        assert np.abs(d[jumps]) == pytest.approx(np.full(len(jumps), step), abs=1e-5)
+        inner = np.diff(jumps)[np.diff(jumps) < 10]      # treads, not the centre platform
+        assert inner * T.hs == pytest.approx(np.full(len(inner), cfg["step_tread"]))
+    assert T.labels[:, cfg["types"].index("flat")] == pytest.approx(np.zeros(10))
+
+
+def test_stairs_boxes_match_the_height_map():
+    lanes = [dict(LANE, tread=0.35, riser=0.18, num_steps=3, lip=0.01)]
+    e = make_env(1, overrides=("env.terrain.mode=stairs",), lanes=lanes)
+    m, T = e.model, e.terrain
+    assert m.ngeom == len(e.robot_geoms) + 1 + 3 * 2     # robot, ground plane, 3 steps + 3 lips
+    # every step box's top face is the height map's plateau at its centre
+    for k in range(3):
+        g = m.geom(f"step{2 * k}")
+        x, y, top = g.pos[0], g.pos[1], g.pos[2] + g.size[2]
+        assert top == pytest.approx(0.18 * (k + 1))
+        assert T.height_at(np.array([x]), np.array([y]))[0] == pytest.approx(top, abs=1e-6)
+        assert g.pos[0] - g.size[0] == pytest.approx(2.0 + 0.35 * k)     # the riser sits at its edge
+
+
 def test_stairs_heightfield_geometry_collides_with_the_height_map():
     overrides = ("env.terrain.mode=stairs", "env.terrain.stairs.geometry=heightfield",
                  "env.terrain.stairs.horizontal_scale=0.1")
@@ -517,7 +538,7 @@ def test_stairs_heightfield_geometry_collides_with_the_height_map():
     for _ in range(10):
         e.step(np.zeros((1, 8), np.float32))
     assert e.base_pos[0, 2] == pytest.approx(0.48 + e.nominal_height, abs=0.03)
-    with pytest.raises(E.ConfigError, match="geometry"):
+    with pytest.raises(C.ConfigError, match="geometry"):
         make_env(1, overrides=("env.terrain.mode=stairs", "env.terrain.stairs.geometry=mesh"), lanes=[LANE])
 
 
@@ -539,8 +560,8 @@ def test_flat_ground_reaches_as_far_as_one_episode_can_drive():
         assert not done.any()
     assert e.base_pos[0, 2] == pytest.approx(e.base_pos[1, 2], abs=1e-3)
     # the default config: 1.5 * 0.8 * 20 + 0.5 = 24.5 m, border 21 m; other modes keep config's border
-    assert E.flat_world(E.load_config(None, FLAT)["env"])["border"] == 21.0
-    assert E.flat_world(E.load_config(None)["env"])["border"] == 5.0
+    assert TR.flat_world(C.load_config(None, FLAT)["env"])["border"] == 21.0
+    assert TR.flat_world(C.load_config(None)["env"])["border"] == 5.0
 
 
 def test_curriculum_stairs_tiles_collide_as_boxes_with_vertical_risers():
@@ -574,19 +595,35 @@ def test_curriculum_stairs_tiles_collide_as_boxes_with_vertical_risers():
     h = make_env(1)
     assert h.terrain.boxes == [] and h.model.ngeom == m.ngeom - len(T.boxes)
     assert h._terrain_checksum() != e._terrain_checksum()
-    with pytest.raises(E.ConfigError, match="stairs_geometry"):
+    with pytest.raises(C.ConfigError, match="stairs_geometry"):
         make_env(1, overrides=("env.terrain.stairs_geometry=mesh",))
 
 
+# ----------------------------------------------------------------------------------------------
+# config.py: unknown keys, ranges, legacy configs
+# ----------------------------------------------------------------------------------------------
+def test_bad_config_is_an_error_naming_the_key():
+    with pytest.raises(C.ConfigError, match="env.terrain.foo"):
+        C.load_config(None, ["env.terrain.foo=1"])
+    with pytest.raises(C.ConfigError, match="env.randomization.friction"):
+        C.load_config(None, ["env.randomization.friction=[1.5, 0.2]"])
+    with pytest.raises(C.ConfigError, match="env.rewards.scales.bogus"):
+        E.WheelLeggedEnv({"rewards": {"scales": {"bogus": 1.0}}}, 2)
+    with pytest.raises(C.ConfigError, match="lanes\\[0\\]"):
+        make_env(2, overrides=("env.terrain.mode=stairs",), lanes=[{"tread": 0.3}])
+    with pytest.raises(C.ConfigError, match="not of the form"):
+        C.apply_overrides({}, ["novalue"])
+
+
 def test_upgrade_config_fills_legacy_values_and_names_other_gaps():
-    cfg = E.load_config(None)
+    cfg = C.load_config(None)
     del cfg["env"]["commands"]["heading_command"], cfg["env"]["terrain"]["stairs_geometry"]
-    up, filled = E.upgrade_config(cfg)
+    up, filled = C.upgrade_config(cfg)
     assert sorted(filled) == ["env.commands.heading_command", "env.terrain.stairs_geometry"]
     assert up["env"]["commands"]["heading_command"] is False
     assert up["env"]["terrain"]["stairs_geometry"] == "heightfield"
     assert "heading_command" not in cfg["env"]["commands"]           # the input is not modified
-    assert E.upgrade_config(E.load_config(None))[1] == []
+    assert C.upgrade_config(C.load_config(None))[1] == []
     del cfg["env"]["sim"]["dt"]
-    with pytest.raises(E.ConfigError, match=r"env\.sim\.dt"):
-        E.upgrade_config(cfg)
+    with pytest.raises(C.ConfigError, match=r"env\.sim\.dt"):
+        C.upgrade_config(cfg)

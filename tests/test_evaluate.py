@@ -10,7 +10,9 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import checkpoint  # noqa: E402
 import dynawm  # noqa: E402
+import config as C  # noqa: E402
 import env as E  # noqa: E402
 import evaluate as ev  # noqa: E402
 import metrics  # noqa: E402
@@ -59,25 +61,27 @@ def test_quick_writes_every_output_with_documented_keys(quick_out):
     assert RESULT_KEYS <= set(res)
     assert res["variant"] == "dynawm-res-mt" and res["policy"] == "student" and res["paper_key"] == "ours"
     grid = res["success"]["grid"]
-    assert sorted((c["tread"], c["riser"]) for c in grid) == sorted(
-        (t, h) for t in (0.26, 0.32, 0.35) for h in (0.12, 0.16, 0.18, 0.20))
+    assert sorted((c["tread"], c["riser"]) for c in grid) == [(0.32, h) for h in (0.12, 0.16, 0.18, 0.20)]  # quick
     for cell in grid + list(res["success"]["by_riser"].values()) + list(res["table5"].values()):
         assert CELL_KEYS <= set(cell)
         total = sum(cell[k]["mean"] for k in ("success", "fell", "stalled", "left_lane"))
         assert total == pytest.approx(100.0)  # every robot gets exactly one outcome
     assert set(res["table5"]) == {"irregular_16cm", "flight_20cm"}
     rep = res["representation"]
+    assert rep["num_robots_per_run"] == [11]                     # 16 robots over 11 probe lanes: one each
     for enc in ("teacher", "student"):
         for target in ("height", "friction"):
             assert set(rep[enc][target]) == {"pc_corr", "linear_probe"}
+            assert rep[enc][target]["pc_corr"]["mean"] is not None
+            assert rep[enc][target]["linear_probe"]["mean"] is None     # a fit on 11 robots: below the floor
         assert rep[enc]["effective_rank"]["mean"] is not None
         assert len(rep[enc]["singular_values_mean"]) == 32
     assert set(rep["cca"]) == {"first", "mean"}
     flat = res["flat"]
     assert set(flat) == {"tracking_lin_vel", "tracking_ang_vel", "fell"}
     assert 0.0 <= flat["tracking_lin_vel"]["mean"] <= 1.0 and 0.0 <= flat["fell"]["mean"] <= 100.0
-    assert 0.0 <= rep["cca"]["mean"]["mean"] <= rep["cca"]["first"]["mean"] <= 1.0
-    assert res["protocol"]["runs"] == 1 and res["protocol"]["max_time_s"] == 4.0
+    assert rep["cca"]["first"]["mean"] is None and rep["cca"]["mean"]["mean"] is None
+    assert res["protocol"]["runs"] == 1 and res["protocol"]["quick"] and res["protocol"]["agents_per_lane"] == 16
 
     lat = np.load(quick_out / "latents.npz")
     assert set(lat.files) == {"teacher", "student", "height", "friction", "run", "agent", "step"}
@@ -92,7 +96,8 @@ def test_quick_writes_every_output_with_documented_keys(quick_out):
 
     md = (quick_out / "tables.md").read_text()
     assert "## Table I" in md and "## Table II" in md and "## Table V" in md
-    assert md.count("| Ours | ") >= 3 + 4  # 3 Table II rows + 4 motion rows
+    assert md.count("| Ours [quick, n = 16] | ") >= 1 + 4  # 1 Table II row (32 cm) + 4 motion rows
+    assert "quick (n = 16 robots per cell, 1 run)" in md and "| Ours | " not in md
     assert "98.0 ± 1.4" in md  # the paper's reference column
 
 
@@ -102,7 +107,7 @@ def test_compare_from_results_json(quick_out, tmp_path):
     assert r.returncode == 0, r.stderr
     md = (tmp_path / "tables.md").read_text()
     # one row per checkpoint; the same checkpoint twice is told apart by its place in the list
-    rows = [line for line in md.splitlines() if "| 35 cm |" in line]
+    rows = [line for line in md.splitlines() if "| 32 cm |" in line]           # quick: the 32 cm treads
     assert len(rows) == 2 and rows[0].startswith("| Ours [0: ") and rows[1].startswith("| Ours [1: ")
     assert len(json.loads((tmp_path / "results.json").read_text())["methods"]) == 2
 
@@ -125,7 +130,7 @@ def test_probe_only_gives_the_full_runs_table1_and_mixes_in_compare(trained_ckpt
     assert r.returncode == 0, r.stderr
     md = (tmp_path / "cmp" / "tables.md").read_text()
     assert md.count("| Height | Tea. (Ours [") == 2  # Table I: both
-    rows = [line for line in md.splitlines() if "| 35 cm |" in line]
+    rows = [line for line in md.splitlines() if "| 32 cm |" in line]
     assert len(rows) == 1 and rows[0].startswith("| Ours [1: ")  # Table II: the full result only
 
 
@@ -141,7 +146,7 @@ def test_flat_only_gives_the_full_runs_flat_section_and_mixes_in_compare(trained
     assert res["flat"] == full["flat"]
     md = (out / "tables.md").read_text()
     assert "## Flat-ground tracking" in md and "## Table II" not in md and "| Height |" not in md
-    assert f"| Ours | {full['flat']['tracking_lin_vel']['mean']:.3f} |" in md
+    assert f"| Ours [quick, n = 16] | {full['flat']['tracking_lin_vel']['mean']:.3f} |" in md
 
     r = _run(["evaluate.py", "--compare", str(out / "results.json"), str(quick_out / "results.json"),
               "--out", str(tmp_path / "cmp")])
@@ -158,7 +163,7 @@ def test_flat_only_gives_the_full_runs_flat_section_and_mixes_in_compare(trained
 
 
 def _rollout_histories(ckpt_path, steps=40):
-    cfg, agent, ckpt = dynawm.load_checkpoint(ckpt_path)
+    cfg, agent, ckpt = checkpoint.load_checkpoint(ckpt_path)
     c = ev.scene_env_cfg(cfg["env"], [report._lane(0.32, 0.16, 10)], 0.5, 30.0)
     env = ev.make_env(c, 4, 0, ckpt)
     act = ev.make_actor(agent, "student")
@@ -193,7 +198,7 @@ def test_export_round_trip_in_fresh_process(trained_ckpt, tmp_path):
 
 
 def test_policy_json_rebuilds_the_env_observation(trained_ckpt, tmp_path):
-    cfg, agent, ckpt = dynawm.load_checkpoint(trained_ckpt)
+    cfg, agent, ckpt = checkpoint.load_checkpoint(trained_ckpt)
     c = ev.scene_env_cfg(cfg["env"], [report._lane(0.32, 0.16, 10)], 0.5, 30.0)
     env = ev.make_env(c, 3, 1, ckpt)
     spec = ev.policy_spec(cfg, ckpt, env)
@@ -245,12 +250,12 @@ def test_bad_input_fails_with_one_line(trained_ckpt, tmp_path):
 
 
 def test_policy_choice_per_method():
-    cfg = E.load_config()
+    cfg = C.load_config()
     env = E.WheelLeggedEnv({**cfg["env"], "terrain": {**cfg["env"]["terrain"], "mode": "flat"}}, 1)
     dims = (env.num_obs, env.num_privileged, env.history_len, env.num_actions)
 
     def agent(method):
-        c = E.apply_overrides(cfg, [f"algorithm.method={method}", "algorithm.world_model='off'",
+        c = C.apply_overrides(cfg, [f"algorithm.method={method}", "algorithm.world_model='off'",
                                     "algorithm.momentum_target=false"])
         return dynawm.Agent(c, *dims)
 
@@ -267,7 +272,7 @@ def test_run_stairs_outcomes_on_the_real_env(trained_ckpt, monkeypatch):
     # Scripted policies through the real env. Zero actions leave the wheels unpowered: the biped
     # tips over in ~0.7 s (a fall), but a 0.3 s time limit comes first (a stall); legs driven to
     # their limits fold the robot onto the ground (a fall).
-    cfg, agent, ckpt = dynawm.load_checkpoint(trained_ckpt)
+    cfg, agent, ckpt = checkpoint.load_checkpoint(trained_ckpt)
     lanes = [report._lane(0.32, 0.16, 10)]
     for action, cap, expected in ((0.0, 0.3, metrics.OUTCOME_STALLED), (0.0, 3.0, metrics.OUTCOME_FELL),
                                   (10.0, 3.0, metrics.OUTCOME_FELL)):
@@ -310,8 +315,8 @@ def test_run_flat_counts_falls_and_tracking(trained_ckpt):
 
 def test_compare_names_a_changed_robot_xml(trained_ckpt):
     ckpt = torch.load(trained_ckpt, weights_only=True)
-    assert ckpt["robot_sha1"] == dynawm.robot_sha1()
-    sig = ev.robot_signature(ckpt)
+    assert ckpt["robot_sha1"] == checkpoint.robot_sha1()
+    sig = checkpoint.robot_signature(ckpt)
     changed = {**sig, "robot_sha1": "0" * 40}
     older = {**sig, "robot_sha1": None}            # a checkpoint written before the field existed
     mk = lambda robot, name: {"robot": robot, "checkpoint": name}  # noqa: E731
@@ -330,10 +335,10 @@ def test_custom_risers_align_the_paper_columns(quick_out):
     res["success"]["by_riser"] = {"0.04": res["success"]["by_riser"]["0.16"], "0.12": res["success"]["by_riser"]["0.12"]}
     res["protocol"]["risers_m"] = [0.04, 0.12]
     md = report.tables_markdown([res], report.load_paper_results())
-    row = next(ln for ln in md.splitlines() if ln.startswith("| Ours | 35 cm |"))
+    row = next(ln for ln in md.splitlines() if ln.startswith("| Ours [quick, n = 16] | 32 cm |"))
     cols = [c.strip() for c in row.strip("|").split("|")]
     assert len(cols) == 2 + 2 + 2        # method, width, two risers of ours, two paper columns
-    assert cols[4:] == ["–", "98.0 ± 1.4"]   # no paper number at 4 cm; the paper's 35 cm x 12 cm cell
+    assert cols[4:] == ["–", "100.0 ± 0.0"]   # no paper number at 4 cm; the paper's 32 cm x 12 cm cell
     other = json.loads((quick_out / "results.json").read_text())
     with pytest.raises(report.EvalError, match="different Table II risers"):
         report.tables_markdown([res, other], report.load_paper_results())
@@ -347,8 +352,7 @@ def test_bad_risers_fail_with_one_line(trained_ckpt, tmp_path):
 
 
 def test_scene_holds_heading_where_training_used_heading_commands():
-    import env as E
-    cfg = E.load_config()["env"]
+    cfg = C.load_config()["env"]
     c = ev.scene_env_cfg(cfg, [report._lane(0.3, 0.12, 10)], 0.5, 30.0)
     assert c["commands"]["heading"] == [0.0, 0.0] and c["commands"]["ang_vel_z"] == cfg["commands"]["ang_vel_z"]
     e = E.WheelLeggedEnv(c, 2, seed=0)
@@ -380,7 +384,7 @@ SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "dynawm-hop-block.pt": 2900, "cts-ho
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
-    # README "Results": every shipped policy loads with today's code (env.LEGACY_VALUES fills newer keys)
+    # README "Results": every shipped policy loads with today's code (config.LEGACY_VALUES fills newer keys)
     path = os.path.join(ROOT, "checkpoints", name)
     assert os.path.getsize(path) < 4e6
     cfg, agent, ckpt = ev.load_agent(path)

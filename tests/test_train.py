@@ -14,6 +14,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import checkpoint  # noqa: E402
 import dynawm  # noqa: E402
 import train  # noqa: E402
 
@@ -60,7 +61,7 @@ def test_every_variant_trains_and_resumes(tmp_path):
                                "--run-dir", d) == 0, variant
         ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)
         assert ck["iteration"] == 3 and {"model", "optimizer", "rng", "env_state"} <= set(ck)
-        cfg, agent, _ = dynawm.load_checkpoint(os.path.join(d, "checkpoints", "final.pt"))
+        cfg, agent, _ = checkpoint.load_checkpoint(os.path.join(d, "checkpoints", "final.pt"))
         r = rows(d)
         assert [int(x["iteration"]) for x in r] == [1, 2, 3], variant
         assert all(x["loss_ppo_t"] != "" and x["loss_value"] != "" for x in r), variant
@@ -93,7 +94,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
         for pid, st in ca["optimizer"][name]["state"].items():
             for k, v in st.items():
                 assert torch.equal(v, cb["optimizer"][name]["state"][pid][k]), f"optimizer {name} {k}"
-    ea, eb = dynawm.from_saveable(ca["env_state"]), dynawm.from_saveable(cb["env_state"])
+    ea, eb = checkpoint.from_saveable(ca["env_state"]), checkpoint.from_saveable(cb["env_state"])
     np.testing.assert_array_equal(ea["env"]["sim"]["qpos"], eb["env"]["sim"]["qpos"])
     assert torch.equal(ca["rng"]["torch"], cb["rng"]["torch"])
     ra, rb = rows(a), rows(b)
