@@ -24,6 +24,9 @@ from report import (PROTOCOL, RESULTS_FORMAT, EvalError, _lane, check_same_robot
                     write_compare, write_json, write_outputs)
 
 
+# --quick: fewer robots and cells, each trial as long as the protocol's (a climber has the time to climb)
+QUICK = {"agents": 16, "treads_m": [0.32]}
+
 # Checkpoint variant (dynawm.variant_name) -> key of the paper's rows in paper_results.json.
 PAPER_KEYS = {"dynawm-res-mt": "ours", "dynawm-off-mt": "wo_wm", "dynawm-res-nomt": "wo_mt",
               "rma": "rma", "cts": "cts", "robust": "robust"}
@@ -43,12 +46,12 @@ def method_label(variant: str, paper: dict) -> str:
 # Checkpoint, policy and environment
 # ----------------------------------------------------------------------------------------------
 def load_agent(path: str):
-    """(cfg, agent, ckpt) via dynawm.load_checkpoint, with every failure as an EvalError."""
-    import dynawm
-    from env import upgrade_config
+    """(cfg, agent, ckpt) via checkpoint.load_checkpoint, with every failure as an EvalError."""
+    import checkpoint
+    from config import upgrade_config
     try:
-        cfg, agent, ckpt = dynawm.load_checkpoint(path, device="cpu")
-        ckpt["config"] = cfg = upgrade_config(cfg)[0]    # keys added since it was written: env.LEGACY_VALUES
+        cfg, agent, ckpt = checkpoint.load_checkpoint(path, device="cpu")
+        ckpt["config"] = cfg = upgrade_config(cfg)[0]    # keys added since it was written: config.LEGACY_VALUES
         return cfg, agent, ckpt
     except (FileNotFoundError, ValueError) as e:
         raise EvalError(str(e)) from None
@@ -87,18 +90,18 @@ def make_actor(agent, policy: str):
 def stairs_scene() -> dict:
     """The evaluation stairs layout (lane width, run-up, start, landing, sample spacing): the env's
     current defaults, so that every checkpoint is tested on the same stairs whatever its config."""
-    import env as envmod
-    return copy.deepcopy(envmod.default_env_config()["terrain"]["stairs"])
+    import config
+    return copy.deepcopy(config.default_env_config()["terrain"]["stairs"])
 
 
 def _with_overrides(c: dict, overrides) -> dict:
     """An env config with `--set env.KEY=VALUE` overrides applied; a bad key is an EvalError."""
-    import env as envmod
+    import config
     if not overrides:
         return c
     try:
-        return envmod.apply_overrides({"env": c}, list(overrides))["env"]
-    except envmod.ConfigError as e:
+        return config.apply_overrides({"env": c}, list(overrides))["env"]
+    except config.ConfigError as e:
         raise EvalError(str(e)) from None
 
 
@@ -150,11 +153,12 @@ def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict):
     and a test that kept it would end a robot that stops for termination.stall_time_s as a fall, where the
     protocol calls it stalled at the time limit and gives it the whole time to climb (README "Correction").
     """
+    import config
     import env as envmod
     cfg_env = {**cfg_env, "termination": {**cfg_env["termination"], "stall_time_s": 0.0}}
     try:
         env = envmod.WheelLeggedEnv(cfg_env, num_envs, seed=seed)
-    except envmod.ConfigError as e:
+    except config.ConfigError as e:
         raise EvalError(f"incompatible config: the checkpoint's env config fails here ({e})") from None
     for name, mine in (("obs_layout", env.obs_layout), ("privileged_layout", env.privileged_layout)):
         theirs = [(str(n), int(k)) for n, k in ckpt[name]]
@@ -172,14 +176,52 @@ def _nominal_distance(scene: dict, lane: dict, start_x: float, goal_past: float)
     return scene["run_up"] + treads + goal_past - start_x
 
 
+def stairs_steps(lanes: list, command_vx: float, dt: float, start_x=None) -> int:
+    """Policy steps of a stairs test: the time limit of its longest lane (time_factor x start-to-goal / command)."""
+    scene = stairs_scene()
+    start = scene["start_x"] if start_x is None else start_x
+    longest = max(_nominal_distance(scene, ln, start, PROTOCOL["goal_past_top_m"]) for ln in lanes)
+    return int(math.ceil(PROTOCOL["time_factor"] * longest / command_vx / dt))
+
+
+class Progress:
+    """One tqdm bar over a whole evaluation, in policy steps with an ETA; a section that ends before its
+    planned steps (every robot decided) fills the rest of its share at its end."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        from tqdm import tqdm
+        self.bar = tqdm(total=total, unit="step", disable=not enabled, dynamic_ncols=True, file=sys.stderr)
+        self.left = 0
+
+    def section(self, name: str, planned: int) -> "Progress":
+        self.end()
+        self.left = planned
+        self.bar.set_description(name)
+        return self
+
+    def step(self) -> None:
+        if self.left > 0:
+            self.bar.update(1)
+            self.left -= 1
+
+    def end(self) -> None:
+        self.bar.update(self.left)
+        self.left = 0
+
+    def close(self) -> None:
+        self.end()
+        self.bar.close()
+
+
 def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agents_per_lane: int,
                command_vx: float, seed: int, friction=None, noise=False, randomize=False, overrides=(),
-               max_time_s=None, on_step=None) -> dict:
+               max_time_s=None, on_step=None, progress=None) -> dict:
     """Run agents_per_lane robots on each lane until every robot's first episode is decided.
 
     Returns per robot: lane index, outcome code, decision time (s), and the motion metrics over the
     climb window [first riser - motion_window_before_m, goal line], pre-termination steps only.
-    `max_time_s` caps every time limit (--quick). `on_step(env)` is called after every step (video).
+    `max_time_s` caps every time limit (video). `on_step(env)` is called after every step (video); `progress`
+    (a Progress) counts the steps.
     """
     p = PROTOCOL
     v = float(command_vx)
@@ -209,6 +251,8 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
         det.update(x, done, info["time_outs"], np.abs(env.base_pos[:, 1] - y0) > half_lane)
         if on_step is not None:
             on_step(env)
+        if progress is not None:
+            progress.step()
     return {"lane": env.terrain_type.copy(), "outcome": det.outcome.copy(),
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
@@ -265,7 +309,7 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
 
 
 def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
-             randomize=False, overrides=(), max_time_s=None) -> dict:
+             randomize=False, overrides=(), progress=None) -> dict:
     """Flat-ground command tracking: each robot's first episode under the training command ranges.
 
     Returns the mean over robots and steps of the two tracking terms' values (Table III's exp
@@ -276,7 +320,7 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
     c["terrain"]["mode"] = "flat"
     c["terrain"]["curriculum"] = False
     c["terrain"]["stairs"] = stairs_scene()   # unused on flat ground; current keys, so --set env.terrain.stairs.* applies
-    c["episode_length_s"] = float(min(PROTOCOL["flat"]["episode_s"], max_time_s or np.inf))
+    c["episode_length_s"] = float(PROTOCOL["flat"]["episode_s"])
     c["observation"]["noise"]["enabled"] = bool(noise)
     c["randomization"]["enabled"] = bool(randomize)
     c = _with_overrides(c, overrides)
@@ -293,28 +337,31 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
         steps += live
         fell |= active & done & ~info["time_outs"]
         active &= ~done
+        if progress is not None:
+            progress.step()
     steps = np.maximum(steps, 1)
     return {"tracking_lin_vel": float(np.mean(lin / steps)), "tracking_ang_vel": float(np.mean(ang / steps)),
             "fell": 100.0 * float(fell.mean())}
 
 
+def probe_plan(dt: float) -> tuple:
+    """(lanes, start_x, policy steps) of the representation probe."""
+    pp = PROTOCOL["probe"]
+    lanes = [_lane(pp["tread_m"], r, pp["num_steps"]) for r in pp["risers_m"]]
+    start_x = stairs_scene()["run_up"] - pp["start_before_first_riser_m"]
+    return lanes, start_x, stairs_steps(lanes[:1], PROTOCOL["command_vx_m_s"], dt, start_x)
+
+
 def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
-              randomize=False, overrides=(), max_time_s=None) -> dict:
+              randomize=False, overrides=(), progress=None) -> dict:
     """Latents of both encoders on the same steps, on lanes with risers 0-0.20 m and friction
     from the checkpoint's training range. Samples: every k-th step, robots on the flight
     (from window_before_first_riser_m before the first riser to the top landing), not done."""
     import torch
-    pp, p = PROTOCOL["probe"], PROTOCOL
-    lanes = [_lane(pp["tread_m"], r, pp["num_steps"]) for r in pp["risers_m"]]
-    per_lane = max(1, int(round(num_agents / len(lanes))))
-    scene = stairs_scene()
-    start_x = scene["run_up"] - pp["start_before_first_riser_m"]
-    v = p["command_vx_m_s"]
-    dist = _nominal_distance(scene, lanes[0], start_x, p["goal_past_top_m"])
+    pp, v = PROTOCOL["probe"], PROTOCOL["command_vx_m_s"]
     dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
-    steps = int(math.ceil(p["time_factor"] * dist / v / dt))
-    if max_time_s is not None:
-        steps = min(steps, int(math.ceil(max_time_s / dt)))
+    lanes, start_x, steps = probe_plan(dt)
+    per_lane = max(1, int(round(num_agents / len(lanes))))
     c = scene_env_cfg(cfg_env, lanes, v, steps * dt + 1.0, cfg_env["randomization"]["friction"], noise, randomize,
                       overrides, start_x=start_x)
     n = len(lanes) * per_lane
@@ -324,6 +371,8 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
     out = {k: [] for k in ("teacher", "student", "height", "friction", "agent", "step")}
     for t in range(steps):
         obs, _, done, _ = env.step(act(obs))
+        if progress is not None:
+            progress.step()
         if t % pp["sample_every_steps"]:
             continue
         x = env.base_pos[:, 0]
@@ -353,8 +402,11 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
 def representation_metrics(samples: dict) -> dict:
     """Table I metrics of one run's probe samples; None where there are too few samples."""
     pp = PROTOCOL["probe"]
-    out = {"num_samples": int(len(samples["height"]))}
-    enough = out["num_samples"] >= 10 and len(np.unique(samples["agent"])) >= 2
+    robots = len(np.unique(samples["agent"]))
+    out = {"num_samples": int(len(samples["height"])), "num_robots": int(robots)}
+    enough = out["num_samples"] >= 10 and robots >= 2
+    # a fitted map (ridge probe, CCA) on few robots reads their noise: CCA was 1.00 on 11 (README "Evaluation")
+    fit = enough and robots >= pp["min_robots_fit"]
     for enc in ("teacher", "student"):
         z = samples.get(enc)
         if z is None:
@@ -365,14 +417,14 @@ def representation_metrics(samples: dict) -> dict:
             m[target] = {
                 "pc_corr": pc_correlation(z, y) if enough else None,
                 "linear_probe": (linear_probe_r2(z, y, groups=samples["agent"], train_frac=pp["train_frac"],
-                                                 alpha=pp["ridge_alpha"]) if enough else None)}
+                                                 alpha=pp["ridge_alpha"]) if fit else None)}
         m["effective_rank"] = effective_rank(z) if enough else None
         m["singular_values"] = singular_values(z).tolist() if enough else None
         out[enc] = m
     if samples.get("teacher") is not None and samples.get("student") is not None:
-        rho = cca(samples["student"], samples["teacher"]) if enough else None
-        out["cca"] = {"first": float(rho[0]) if enough else None, "mean": float(rho.mean()) if enough else None,
-                      "all": rho.tolist() if enough else None}
+        rho = cca(samples["student"], samples["teacher"]) if fit else None
+        out["cca"] = {"first": float(rho[0]) if fit else None, "mean": float(rho.mean()) if fit else None,
+                      "all": rho.tolist() if fit else None}
     return out
 
 
@@ -383,7 +435,8 @@ def _nan(x):
 def aggregate_representation(per_run: list) -> dict:
     """Mean +- std over runs of every Table I number."""
     first = per_run[0]
-    out = {"num_samples_per_run": [r["num_samples"] for r in per_run]}
+    out = {"num_samples_per_run": [r["num_samples"] for r in per_run],
+           "num_robots_per_run": [r["num_robots"] for r in per_run]}
     for enc in ("teacher", "student"):
         if enc not in first:
             continue
@@ -424,52 +477,75 @@ def stairs_cell(runs: list, select) -> dict:
     return cell
 
 
-def grid_lanes(risers: list) -> list:
-    """Lanes of the Table II grid at these risers (m), tread-major."""
-    return [_lane(t, r, PROTOCOL["num_steps"]) for t in PROTOCOL["treads_m"] for r in risers]
+def grid_lanes(risers: list, treads: list) -> list:
+    """Lanes of the Table II grid at these risers and treads (m), tread-major."""
+    return [_lane(t, r, PROTOCOL["num_steps"]) for t in treads for r in risers]
 
 
 def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
-                        noise: bool = False, randomize: bool = False, overrides=(), max_time_s=None, log=print,
-                        risers=None, probe_only: bool = False, flat_only: bool = False):
+                        noise: bool = False, randomize: bool = False, overrides=(), log=print,
+                        risers=None, probe_only: bool = False, flat_only: bool = False, treads=None,
+                        quick: bool = False, progress: bool = True):
     """Run the whole protocol on one checkpoint. Returns (results dict, probe samples per run).
 
-    `max_time_s` caps every episode (--quick: a smoke test of the pipeline, not the paper's protocol).
-    `risers` (m) replaces Table II's risers, e.g. lower ones for a policy still on the curriculum.
+    `risers` and `treads` (m) replace Table II's, e.g. lower risers for a policy still on the curriculum.
+    `quick` marks a reduced run (--quick: fewer robots and cells, every trial as long as the protocol's) in
+    the results, so that its tables and figures say so. `progress`: a tqdm bar over the whole evaluation.
     `probe_only` runs only the representation probe (Table I, PCA): the results then hold no
     "success", "table5" or "flat" entries. `flat_only` runs only the flat-ground tracking test: the
     results hold "flat" and no "success", "table5" or "representation", and no probe samples come back.
     Each section draws its own seeds, so a section run alone gives the numbers of the full protocol.
     """
+    import checkpoint
     if probe_only and flat_only:
         raise ValueError("probe_only and flat_only exclude each other")
     risers = [float(h) for h in (PROTOCOL["risers_m"] if risers is None else risers)]
+    treads = [float(t) for t in (PROTOCOL["treads_m"] if treads is None else treads)]
     cfg, agent, ckpt = load_agent(path)
     policy = choose_policy(agent, policy)
     paper = load_paper_results()
     variant = ckpt["variant"]
     cfg_env = cfg["env"]
-    kw = dict(noise=noise, randomize=randomize, overrides=overrides, max_time_s=max_time_s)
-    lanes = grid_lanes(risers)
+    lanes = grid_lanes(risers, treads)
+    dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
+    # the sections of one run and their planned policy steps (the bar's units)
+    sections = []
+    if not probe_only:
+        sections.append(("flat ground", int(math.ceil(PROTOCOL["flat"]["episode_s"] / dt))))
+    if not (probe_only or flat_only):
+        sections.append(("Table II grid", stairs_steps(lanes, PROTOCOL["command_vx_m_s"], dt)))
+        sections += [(f"Table V {name}", stairs_steps([sc["lane"]], sc["command_vx_m_s"], dt))
+                     for name, sc in PROTOCOL["table5"].items()]
+    if not flat_only:
+        sections.append(("probe", probe_plan(dt)[2]))
+    plan = dict(sections)
+    kw = dict(noise=noise, randomize=randomize, overrides=overrides)
+    # before any work: one robot on one lane fails here for a checkpoint this env cannot take, or a bad --set
+    make_env(scene_env_cfg(cfg_env, lanes[:1], PROTOCOL["command_vx_m_s"], 1.0, **kw), 1, seed, ckpt)
+    bar = Progress(runs * sum(plan.values()), enabled=progress)
     grid_runs, t5_runs, probe_runs, flat_runs = [], {k: [] for k in PROTOCOL["table5"]}, [], []
     t_start = time.time()
-    for r in range(runs):
-        s = seed + 1000 * r
-        if not probe_only:
-            flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw))
-            log(f"run {r + 1}/{runs}: flat-ground tracking done ({time.time() - t_start:.0f} s)")
-        if not (probe_only or flat_only):
-            grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"], s,
-                                        **kw))
-            log(f"run {r + 1}/{runs}: stairs grid done ({time.time() - t_start:.0f} s)")
-            for name, sc in PROTOCOL["table5"].items():
-                t5_runs[name].append(run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]], agents,
-                                                sc["command_vx_m_s"], s + 1, friction=sc["friction"], **kw))
-            log(f"run {r + 1}/{runs}: Table V scenes done ({time.time() - t_start:.0f} s)")
-        if not flat_only:
-            probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw))
-            log(f"run {r + 1}/{runs}: representation probe done, {len(probe_runs[-1]['height'])} samples "
-                f"({time.time() - t_start:.0f} s)")
+    try:
+        for r in range(runs):
+            s = seed + 1000 * r
+            tag = f"run {r + 1}/{runs}"
+            if not probe_only:
+                flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw,
+                                          progress=bar.section(f"{tag} flat ground", plan["flat ground"])))
+            if not (probe_only or flat_only):
+                grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"],
+                                            s, **kw, progress=bar.section(f"{tag} Table II", plan["Table II grid"])))
+                for name, sc in PROTOCOL["table5"].items():
+                    t5_runs[name].append(run_stairs(
+                        agent, policy, ckpt, cfg_env, [sc["lane"]], agents, sc["command_vx_m_s"], s + 1,
+                        friction=sc["friction"], **kw,
+                        progress=bar.section(f"{tag} Table V {name}", plan[f"Table V {name}"])))
+            if not flat_only:
+                probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw,
+                                            progress=bar.section(f"{tag} probe", plan["probe"])))
+    finally:
+        bar.close()
+    log(f"evaluated {runs} run{'s' if runs != 1 else ''} in {time.time() - t_start:.0f} s")
 
     results = {
         "format_version": RESULTS_FORMAT,
@@ -480,10 +556,11 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         "paper_key": PAPER_KEYS.get(variant),
         "iteration": int(ckpt.get("iteration", -1)),
         "policy": policy,
-        "robot": robot_signature(ckpt),
-        "protocol": {**copy.deepcopy(PROTOCOL), "risers_m": risers, "runs": runs, "agents_per_lane": agents, "seed": seed,
+        "robot": checkpoint.robot_signature(ckpt),
+        "protocol": {**copy.deepcopy(PROTOCOL), "risers_m": risers, "treads_m": treads, "runs": runs,
+                     "agents_per_lane": agents, "seed": seed,
                      "noise": noise, "randomization": randomize, "overrides": list(overrides),
-                     "max_time_s": max_time_s, "probe_only": probe_only, "flat_only": flat_only,
+                     "quick": quick, "probe_only": probe_only, "flat_only": flat_only,
                      "policy_dt_s": cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"],
                      "training_friction_range": cfg_env["randomization"]["friction"],
                      "stairs_scene": {k: v for k, v in stairs_scene().items() if k != "lanes"}},
@@ -508,18 +585,6 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         results.update({"success": {"grid": grid, "by_riser": by_riser}, "table5": table5})
     results["wall_time_s"] = round(time.time() - t_start, 1)
     return results, probe_runs
-
-
-def robot_signature(ckpt: dict) -> dict:
-    """What makes two checkpoints the same robot: action/observation interface and actuation."""
-    env_cfg = ckpt["config"]["env"]
-    return {"obs_layout": [[str(n), int(k)] for n, k in ckpt["obs_layout"]],
-            "privileged_layout": [[str(n), int(k)] for n, k in ckpt["privileged_layout"]],
-            "num_actions": int(ckpt["num_actions"]),
-            "control": copy.deepcopy(env_cfg["control"]),
-            "wheel_shape": env_cfg["sim"].get("wheel_shape"),
-            "sim_dt": env_cfg["sim"]["dt"], "decimation": env_cfg["sim"]["decimation"],
-            "robot_sha1": ckpt.get("robot_sha1")}          # absent in checkpoints older than the field
 
 
 # ----------------------------------------------------------------------------------------------
@@ -761,9 +826,42 @@ def view(ckpt_path: str, policy=None, seed: int = 0, overrides=()) -> None:
 # ----------------------------------------------------------------------------------------------
 # Command line
 # ----------------------------------------------------------------------------------------------
+# names train.py gives every run's checkpoints: the default output folder names the run too
+GENERIC_CHECKPOINTS = ("last", "final")
+
+
 def _default_out(ckpt_path: str) -> str:
-    stem = os.path.splitext(os.path.basename(ckpt_path))[0]
-    return os.path.join(os.path.dirname(os.path.abspath(ckpt_path)), f"eval-{stem}")
+    """runs/eval-<checkpoint name>/ (outside the tracked folders); a run folder's generic checkpoint
+    (last.pt, final.pt, ckpt_N.pt, stage_X.pt) is named with its run: runs/eval-<run>-<name>/."""
+    folder, name = os.path.split(os.path.abspath(ckpt_path))
+    stem = os.path.splitext(name)[0]
+    if stem in GENERIC_CHECKPOINTS or stem.startswith(("ckpt_", "stage_")):
+        run = os.path.dirname(folder) if os.path.basename(folder) == "checkpoints" else folder
+        stem = f"{os.path.basename(run)}-{stem}"
+    return os.path.join("runs", f"eval-{stem}")
+
+
+def check_out_dir(path: str, flag: str = "--out") -> None:
+    """EvalError, before any work, where `path` cannot become a folder we write into."""
+    probe = os.path.abspath(path)
+    if os.path.exists(probe) and not os.path.isdir(probe):
+        raise EvalError(f"{flag} {path}: exists and is not a folder")
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe):
+        raise EvalError(f"{flag} {path}: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise EvalError(f"{flag} {path}: {probe} is not writable")
+
+
+def check_checkpoint_path(path: str) -> None:
+    """EvalError for a checkpoint argument that names no file (a folder, a missing path)."""
+    if os.path.isdir(path):
+        hint = next((os.path.join(path, n) for n in ("final.pt", "checkpoints/final.pt", "last.pt",
+                                                     "checkpoints/last.pt") if os.path.isfile(os.path.join(path, n))), None)
+        raise EvalError(f"{path} is a folder, not a checkpoint file" + (f" (did you mean {hint}?)" if hint else ""))
+    if not os.path.isfile(path):
+        raise EvalError(f"checkpoint not found: {path}")
 
 
 def _read_results(path: str) -> dict:
@@ -782,10 +880,10 @@ def _robot_of(path: str) -> dict:
     if path.endswith(".json"):
         res = _read_results(path)
         return {"checkpoint": res["checkpoint"], "robot": res["robot"]}
-    import dynawm
+    import checkpoint
     try:
-        ckpt = dynawm.read_checkpoint(path)
-        return {"checkpoint": os.path.abspath(path), "robot": robot_signature(ckpt)}
+        ckpt = checkpoint.read_checkpoint(path)
+        return {"checkpoint": os.path.abspath(path), "robot": checkpoint.robot_signature(ckpt)}
     except (FileNotFoundError, ValueError) as e:
         raise EvalError(str(e)) from None
     except (KeyError, TypeError) as e:
@@ -797,8 +895,8 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
     if path.endswith(".json"):
         return _read_results(path)
     res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
-                                      a.max_time_s, log, risers=a.risers, probe_only=a.probe_only,
-                                      flat_only=a.flat_only)
+                                      log, risers=a.risers, probe_only=a.probe_only, flat_only=a.flat_only,
+                                      treads=a.treads, quick=a.quick, progress=not a.no_progress)
     files = write_outputs(out_dir, res, probes, a.save_latents)
     log(f"wrote {out_dir}/: " + ", ".join(files))
     return res
@@ -871,11 +969,13 @@ def main(argv=None) -> int:
                     "figures), export the deployed policy, or watch it. --export, --video and --view each do "
                     "only that; without them the evaluation runs.")
     p.add_argument("checkpoint", nargs="?", help="checkpoint written by train.py")
-    p.add_argument("--out", help="output folder (default: eval-<checkpoint name> beside the checkpoint)")
+    p.add_argument("--out", help="output folder (default: runs/eval-<checkpoint name>)")
     p.add_argument("--runs", type=int, help="independent evaluation runs (paper: 5)")
     p.add_argument("--agents", type=int, help="robots per stair configuration and per probe (paper: 150)")
     p.add_argument("--quick", action="store_true",
-                   help="smoke test: 1 run, 2 agents, episodes capped at 4 s (not the paper protocol)")
+                   help="a reduced run in about a minute: 1 run x 16 robots, the 32 cm treads only, every trial as "
+                        "long as the protocol's (its tables and figures say 'quick')")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--policy", choices=("student", "teacher"),
                    help="default: student (deployed, §IV-D); rma has only the teacher")
     p.add_argument("--seed", type=int, default=0)
@@ -912,8 +1012,8 @@ def main(argv=None) -> int:
         p.error("--probe-only and --flat-only exclude each other")
     if a.flat_only and a.save_latents:
         p.error("--save-latents stores the probe's latents, which --flat-only does not run")
-    a.max_time_s = 4.0 if a.quick else None
     a.runs = a.runs or (1 if a.quick else 5)
+    a.treads = QUICK["treads_m"] if a.quick else None
     if a.hop_mix is not None and not a.reference_hop:
         p.error("--hop-mix goes with --reference-hop")
     a.hop_mix = a.hop_mix or [1.0]
@@ -921,7 +1021,7 @@ def main(argv=None) -> int:
         p.error("--reference-hop plays over the teacher alone; it takes no --policy student, --probe-only, "
                 "--flat-only or --compare")
     a.agents_given = a.agents
-    a.agents = a.agents or (2 if a.quick else 150)
+    a.agents = a.agents or (QUICK["agents"] if a.quick else 150)
     if a.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
@@ -930,6 +1030,13 @@ def main(argv=None) -> int:
     # threads for the cores (measured: 2.7 ms per tiny matmul on a busy 2-core machine)
     torch.set_num_threads(1)
     try:
+        for path in ([a.checkpoint] if a.checkpoint else []) + [c for c in (a.compare or []) if not c.endswith(".json")]:
+            check_checkpoint_path(path)
+        for flag, path in (("--out", a.out), ("--export", a.export)):
+            if path:
+                check_out_dir(path, flag)
+        if a.video:
+            check_out_dir(os.path.dirname(a.video) or ".", "--video")
         if a.compare:
             out = a.out or "compare"
             check_same_robot([_robot_of(path) for path in a.compare])  # before hours of evaluation
@@ -956,7 +1063,9 @@ def main(argv=None) -> int:
             view(a.checkpoint, a.policy, a.seed, a.set)
             actions = True
         if not actions:
-            _results_for(a.checkpoint, a.out or _default_out(a.checkpoint), a, log)
+            out = a.out or _default_out(a.checkpoint)
+            check_out_dir(out)
+            _results_for(a.checkpoint, out, a, log)
         return 0
     except EvalError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)

@@ -42,7 +42,8 @@ PROTOCOL = {
     # Representation probe (Table I, PCA figure).
     "probe": {"risers_m": [round(0.02 * k, 2) for k in range(11)], "tread_m": 0.30, "num_steps": 10,
               "start_before_first_riser_m": 0.3, "window_before_first_riser_m": 0.5,
-              "sample_every_steps": 2, "train_frac": 0.7, "ridge_alpha": 1e-3},
+              "sample_every_steps": 2, "train_frac": 0.7, "ridge_alpha": 1e-3,
+              "min_robots_fit": 100},        # fewer probe robots per run: no linear probe R², no CCA (fits)
 }
 
 
@@ -111,6 +112,29 @@ def _paper_row(paper: dict, *keys):
     return node
 
 
+def quick_label(results: dict) -> str:
+    """'' for the paper's protocol, else what a reader must know about a reduced run: 'quick (n = ...)'."""
+    pr = results["protocol"]
+    if pr.get("max_time_s"):                        # results.json of the older --quick, episodes capped
+        return f"quick, episodes capped at {pr['max_time_s']:.0f} s"
+    if not pr.get("quick"):
+        return ""
+    return f"quick (n = {pr['agents_per_lane']} robots per cell, {pr['runs']} run{'s' if pr['runs'] != 1 else ''})"
+
+
+def _name(results: dict) -> str:
+    """The method label, with the quick label where the run was reduced: in every row and legend."""
+    pr = results["protocol"]
+    if pr.get("max_time_s"):
+        return f"{results['method_label']} [quick, capped]"
+    return f"{results['method_label']} [quick, n = {pr['agents_per_lane']}]" if pr.get("quick") else results["method_label"]
+
+
+def treads_of(results: dict) -> list:
+    """The treads (m) of a result's Table II grid (older results.json: the paper's)."""
+    return results["protocol"].get("treads_m", PROTOCOL["treads_m"])
+
+
 def _with_stairs(results_list: list) -> list:
     """The results that hold the stairs grid and Table V (neither --probe-only nor --flat-only ones)."""
     return [r for r in results_list if "success" in r]
@@ -125,8 +149,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
         pr = r["protocol"]
         out.append(f"- **{r['method_label']}** (`{r['variant']}`, iteration {r['iteration']}, policy {r['policy']}): "
                    f"`{r['checkpoint']}`; {pr['runs']} run{'s' if pr['runs'] != 1 else ''} x {pr['agents_per_lane']} agents"
-                   + ("; **quick mode: episodes capped at %.0f s, not the paper protocol**" % pr["max_time_s"]
-                      if pr.get("max_time_s") else "")
+                   + (f"; **{quick_label(r)}: not the paper's protocol (5 runs x 150 robots, 3 treads)**"
+                      if quick_label(r) else "")
                    + ("; representation probe only (--probe-only)" if pr.get("probe_only") else "")
                    + ("; flat-ground test only (--flat-only)" if pr.get("flat_only") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
@@ -149,11 +173,11 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     for r in full:
         cells = {(c["tread"], c["riser"]): c for c in r["success"]["grid"]}
         pk = r.get("paper_key")
-        for tread in sorted(PROTOCOL["treads_m"], reverse=True):  # the paper lists 35, 32, 26 cm
+        for tread in sorted(treads_of(r), reverse=True):  # the paper lists 35, 32, 26 cm
             ours = [_fmt(cells[(tread, h)]["success"], 1) for h in risers]
             ref = _paper_row(paper, "table2", "success", pk, f"{100 * tread:.0f}") if pk else None
             refs = [_fmt_paper(_at_riser(ref, paper_risers, h), 1) for h in risers]
-            out.append(f"| {r['method_label']} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
+            out.append(f"| {_name(r)} | {100 * tread:.0f} cm | " + " | ".join(ours) + " | "
                        + " | ".join(refs) + " |")
 
     flat = _flat_table(results_list)
@@ -171,7 +195,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             rs = f"{ref['success'][0]}/{ref['success'][1]}" if ref else "–"
             re_ = _fmt_paper(ref["e_smooth"], 2) if ref else "–"
             riser = f"{100 * ln['riser']:.0f}" + (f" ± {100 * ln['riser_noise']:.1f}" if ln["riser_noise"] else "")
-            out.append(f"| {name} | {r['method_label']} | {riser} | U({sc['friction'][0]}, {sc['friction'][1]}) | "
+            out.append(f"| {name} | {_name(r)} | {riser} | U({sc['friction'][0]}, {sc['friction'][1]}) | "
                        f"{sc['command_vx_m_s']} | {_fmt(sc['success'], 1)} | {_fmt(sc['e_smooth'], 2, 'e')} | "
                        f"{_fmt(sc['e_acc'], 2)} | {_fmt(sc['e_engy'], 1)} | {rs} | {re_} |")
 
@@ -181,7 +205,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
     for r in full:
         for h in risers:
             c = r["success"]["by_riser"][f"{h:.2f}"]
-            out.append(f"| {r['method_label']} | {100 * h:.0f} | {_fmt(c['success'], 1)} | {_fmt(c['fell'], 1)} | "
+            out.append(f"| {_name(r)} | {100 * h:.0f} | {_fmt(c['success'], 1)} | {_fmt(c['fell'], 1)} | "
                        f"{_fmt(c['stalled'], 1)} | {_fmt(c['left_lane'], 1)} | {_fmt(c['e_smooth'], 2, 'e')} | "
                        f"{_fmt(c['e_acc'], 2)} | {_fmt(c['e_engy'], 1)} |")
     out.append("")
@@ -203,12 +227,16 @@ def _representation_tables(probed: list, paper: dict) -> list:
                 pk = r.get("paper_key")
                 ref = _paper_row(paper, "table1", target, enc, pk) if pk else None
                 ref = ref or {}
-                out.append(f"| {tname} | {ename} ({r['method_label']}) | {_fmt(rep[enc][target]['pc_corr'], 2)} | "
+                out.append(f"| {tname} | {ename} ({_name(r)}) | {_fmt(rep[enc][target]['pc_corr'], 2)} | "
                            f"{_fmt(rep[enc][target]['linear_probe'], 2)} | {cca_} | "
                            f"{_fmt_paper(ref.get('pc_corr'), 2)} | {_fmt_paper(ref.get('linear_probe'), 2)} | "
                            f"{_fmt_paper(ref.get('cca'), 2)} |")
     out += ["", "CCA: first canonical correlation between student and teacher latents (the paper's "
-            "\"maximum correlation\"); it does not depend on the target, so both blocks show the same value.", ""]
+            "\"maximum correlation\"); it does not depend on the target, so both blocks show the same value.",
+            f"The linear probe and CCA are fitted maps: they are given only for runs with at least "
+            f"{PROTOCOL['probe']['min_robots_fit']} probe robots (fewer: –). Probe robots per run: "
+            + "; ".join(f"{_name(r)} {', '.join(str(n) for n in r['representation'].get('num_robots_per_run', ['?']))}"
+                        for r in probed) + ".", ""]
 
     out += ["## Dimensional-collapse diagnostics (not in the paper)", "",
             "| Encoder | Effective rank ↑ | CCA first | CCA mean over components ↑ | Top-5 singular values (share of total) | Samples per run |",
@@ -221,7 +249,7 @@ def _representation_tables(probed: list, paper: dict) -> list:
             sv = rep[enc]["singular_values_mean"]
             share = ", ".join(f"{v / sum(sv):.2f}" for v in sv[:5]) if sv and sum(sv) > 0 else "–"
             c = rep.get("cca", {}) if enc == "student" else {}
-            out.append(f"| {ename} ({r['method_label']}) | {_fmt(rep[enc]['effective_rank'], 2)} | "
+            out.append(f"| {ename} ({_name(r)}) | {_fmt(rep[enc]['effective_rank'], 2)} | "
                        f"{_fmt(c.get('first'), 2)} | {_fmt(c.get('mean'), 2)} | {share} | "
                        f"{', '.join(str(n) for n in rep['num_samples_per_run'])} |")
     return out
@@ -237,7 +265,7 @@ def _flat_table(results_list: list) -> list:
            "|---|---|---|---|"]
     for r in rows:
         f = r["flat"]
-        out.append(f"| {r['method_label']} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
+        out.append(f"| {_name(r)} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
                    f"{_fmt(f['fell'], 1)} |")
     return out
 
@@ -309,13 +337,13 @@ def plot_success(results_list: list, path: str) -> None:
     xs = [100 * h for h in risers]
     if len(results_list) == 1:
         r = results_list[0]
-        for tread in sorted(PROTOCOL["treads_m"], reverse=True):
+        for tread in sorted(treads_of(r), reverse=True):
             cells = [next(c for c in r["success"]["grid"] if c["tread"] == tread and c["riser"] == h) for h in risers]
             _errorbar(ax, xs, cells, "success", f"tread {100 * tread:.0f} cm")
-        ax.set_title(r["method_label"])
+        ax.set_title(_name(r))
     else:
         for r in results_list:
-            _errorbar(ax, xs, [r["success"]["by_riser"][f"{h:.2f}"] for h in risers], "success", r["method_label"])
+            _errorbar(ax, xs, [r["success"]["by_riser"][f"{h:.2f}"] for h in risers], "success", _name(r))
         ax.set_title("all treads")
     ax.set_xlabel("riser height (cm)")
     ax.set_ylabel("success rate (%)")
@@ -335,7 +363,7 @@ def plot_motion(results_list: list, path: str) -> None:
     for ax, key, ylabel in ((axes[0], "e_smooth", "E_smooth (rad² per step)"), (axes[1], "e_acc", "E_acc (m/s²)"),
                             (axes[2], "e_engy", "E_engy (W)")):
         for r in results_list:
-            _errorbar(ax, xs, [r["success"]["by_riser"][f"{h:.2f}"] for h in risers], key, r["method_label"])
+            _errorbar(ax, xs, [r["success"]["by_riser"][f"{h:.2f}"] for h in risers], key, _name(r))
         ax.set_xlabel("riser height (cm)")
         ax.set_ylabel(ylabel)
         ax.legend(fontsize=8)
@@ -355,7 +383,7 @@ def plot_spectrum(results_list: list, path: str) -> None:
             if sv and sum(sv) > 0:
                 sv = np.asarray(sv)
                 ax.semilogy(np.arange(1, sv.size + 1), sv / sv.sum(), style, marker=".",
-                            label=f"{enc} ({r['method_label']})")
+                            label=f"{enc} ({_name(r)})")
     ax.set_xlabel("component")
     ax.set_ylabel("singular value / sum")
     ax.legend(fontsize=7)
@@ -406,7 +434,8 @@ def write_outputs(out_dir: str, results: dict, probe_runs: list, want_latents: b
         if probe_runs and probe_runs[0][enc] is not None:
             name = f"pca_{enc}.png"
             plot_pca(probe_runs[0], enc, os.path.join(out_dir, name),
-                     f"{'Teacher' if enc == 'teacher' else 'Student'} encoder, {results['method_label']} (run 1)")
+                     f"{'Teacher' if enc == 'teacher' else 'Student'} encoder, {_name(results)} (run 1, "
+                     f"{len(probe_runs[0]['height'])} samples of {probe_runs[0]['num_robots']} robots)")
             files.append(name)
     if want_latents:
         save_latents(os.path.join(out_dir, "latents.npz"), probe_runs)
