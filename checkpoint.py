@@ -41,7 +41,7 @@ def from_saveable(x):
 
 def robot_sha1() -> str:
     """SHA-1 of robot.xml, so that evaluate.py --compare can tell checkpoints of a changed robot apart."""
-    from env import ROBOT_XML
+    from robot import ROBOT_XML
     with open(ROBOT_XML, "rb") as f:
         return hashlib.sha1(f.read()).hexdigest()
 
@@ -122,9 +122,11 @@ def load_networks(agent: Agent, ckpt: dict, skip: tuple = ()) -> None:
         try:
             m.load_state_dict(ckpt["model"][name])
         except RuntimeError as e:
-            detail = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+            detail = [ln.strip() for ln in str(e).splitlines() if ln.strip()][-1]
+            if len(detail) > 120:                        # a list of state-dict keys: the first ones say enough
+                detail = detail[:120].rsplit(",", 1)[0] + ", ..."
             hint = " (train.py --new-student starts the student afresh)" if name in STUDENT_NETWORKS else ""
-            raise ValueError(f"checkpoint network {name!r} does not match its config: {detail[-1]}{hint}") from None
+            raise ValueError(f"checkpoint network {name!r} does not match its config: {detail}{hint}") from None
 
 
 def build_agent(ckpt: dict, device="cpu") -> Agent:

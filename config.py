@@ -46,9 +46,73 @@ def check_ranges(cfg: dict, prefix: str = "") -> None:
 # sections whose entries are names of the user's choosing: a config file may add a schedule or a profile
 OPEN_SECTIONS = ("schedules.", "runner.profiles.")
 
+# Keys whose config.yaml value is null: the type a value must have (null stays allowed), and keys that may be null
+NULLABLE = {"runner.iterations": int, "runner.max_wall_min": float, "runner.schedule": str,
+            "algorithm.desired_kl": float, "env.terrain.stairs.lane_lin_vel_x": list,
+            "env.terrain.stairs.lane_heading": list}
+# Allowed values of numeric keys: (low, high, low included, high included); None = unbounded
+_UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None), (0.0, None, True, None), \
+    (1, None, True, None)
+BOUNDS = {
+    **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix")},
+    **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "lr_ppo", "lr_wm", "lr_student", "lr_hop_bc",
+                                        "desired_kl")},
+    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "hop_bc_coef", "hop_bc_anchor",
+                                           "student_epochs")},
+    **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
+                                           "num_steps")},
+    **{f"runner.{k}": _ONE_UP for k in ("num_envs", "iterations", "save_interval", "pc_corr_samples")},
+    **{f"runner.{k}": _NONNEG for k in ("pc_corr_interval", "torch_threads")},
+    "runner.max_wall_min": _POS,
+    **{f"env.{k}": _POS for k in ("sim.dt", "episode_length_s", "commands.resample_time_s", "terrain.tile_size",
+                                  "terrain.horizontal_scale", "terrain.stairs.horizontal_scale",
+                                  "terrain.stairs.flat_field_size", "terrain.stairs.lane_width")},
+    **{f"env.{k}": _NONNEG for k in ("sim.nthread", "observation.noise.level", "commands.heading_gain",
+                                     "termination.stall_time_s", "terrain.stairs.flat_field_columns")},
+    **{f"env.{k}": _ONE_UP for k in ("sim.decimation", "observation.history_len", "terrain.num_levels")},
+    **{f"policy.{k}": _POS for k in ("init_std", "obs_clip")},
+    "policy.latent_dim": _ONE_UP,
+}
 
-def merge_config(base: dict, override: dict, prefix: str = "") -> dict:
-    """Return base updated by override; every key of override must exist in base (but in OPEN_SECTIONS)."""
+
+def _checked(key: str, old, v):
+    """`v` for config key `key` (config.yaml value `old`) checked against old's type and BOUNDS, one line if not.
+    An int where a float stands becomes a float, and so does a number YAML left as a string ('1e-3')."""
+    kind = NULLABLE.get(key, type(old))
+    if v is None:
+        if old is None or key in NULLABLE:
+            return v
+        raise ConfigError(f"{key}={v!r}: expected {kind.__name__}, got null")
+    if old is None and key not in NULLABLE:
+        return copy.deepcopy(v)
+    if kind is float and isinstance(v, str):
+        try:
+            v = float(v)
+        except ValueError:
+            pass
+    if kind is bool and not isinstance(v, bool) or kind is not bool and isinstance(v, bool) \
+            or kind is int and not isinstance(v, int) \
+            or kind is float and not isinstance(v, (int, float)) or kind in (str, list) and not isinstance(v, kind):
+        name = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string",
+                "list": "a list"}.get(kind.__name__, kind.__name__)
+        raise ConfigError(f"{key}={v!r}: expected {name}" + (" (quote YAML's on/off/yes/no: 'off')"
+                                                               if kind is str and isinstance(v, bool) else ""))
+    if kind is float:
+        v = float(v)
+    if isinstance(old, list) and old and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in old) \
+            and not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        raise ConfigError(f"{key}={v!r}: expected a list of numbers")
+    if key in BOUNDS:
+        lo, hi, lo_in, hi_in = BOUNDS[key]
+        if (lo is not None and (v < lo or (v == lo and not lo_in))) or (hi is not None and (v > hi or (v == hi and not hi_in))):
+            rng = f"{'[' if lo_in else '('}{lo}, {hi if hi is not None else '∞'}{']' if hi_in else ')'}"
+            raise ConfigError(f"{key}={v!r}: must lie in {rng}")
+    return copy.deepcopy(v)
+
+
+def merge_config(base: dict, override: dict, prefix: str = "", strict: bool = False) -> dict:
+    """Return base updated by override; every key of override must exist in base (but in OPEN_SECTIONS). `strict`
+    (a config file, a --set) also checks each value against the type of the value it replaces and BOUNDS."""
     out = copy.deepcopy(base)
     for k, v in (override or {}).items():
         key = f"{prefix}{k}"
@@ -60,22 +124,26 @@ def merge_config(base: dict, override: dict, prefix: str = "") -> dict:
         if isinstance(out[k], dict):
             if not isinstance(v, dict):
                 raise ConfigError(f"config key '{key}' is a section, got {v!r}")
-            out[k] = merge_config(out[k], v, key + ".")
+            out[k] = merge_config(out[k], v, key + ".", strict)
         else:
-            out[k] = copy.deepcopy(v)
+            out[k] = _checked(key, out[k], v) if strict and not key.startswith(OPEN_SECTIONS) else copy.deepcopy(v)
     return out
 
 
 def apply_overrides(cfg: dict, overrides) -> dict:
-    """Apply "a.b.c=value" strings (value parsed as YAML) to cfg; unknown keys raise ConfigError."""
+    """Apply "a.b.c=value" strings (value parsed as YAML) to cfg; an unknown key, or a value of the wrong type or
+    out of BOUNDS, raises ConfigError naming the key."""
     for item in overrides or ():
         if "=" not in item:
             raise ConfigError(f"override '{item}' is not of the form key=value")
         key, raw = item.split("=", 1)
-        nested = yaml.safe_load(raw)
+        try:
+            nested = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"override '{item}': the value is not YAML ({str(e).splitlines()[0]})") from None
         for part in reversed(key.strip().split(".")):
             nested = {part: nested}
-        cfg = merge_config(cfg, nested)
+        cfg = merge_config(cfg, nested, strict=True)
     return cfg
 
 
@@ -87,7 +155,7 @@ def load_config(path: str | None = DEFAULT_CONFIG, overrides=()) -> dict:
         if not os.path.isfile(path):
             raise FileNotFoundError(f"config file not found: {path}")
         with open(path) as f:
-            cfg = merge_config(cfg, yaml.safe_load(f) or {})
+            cfg = merge_config(cfg, yaml.safe_load(f) or {}, strict=True)
     cfg = apply_overrides(cfg, overrides)
     check_ranges(cfg)
     return cfg
@@ -167,3 +235,15 @@ def upgrade_config(cfg: dict) -> tuple:
 def default_env_config() -> dict:
     """The `env` section of the repository's config.yaml."""
     return load_config(None)["env"]
+
+
+def check_output_dir(path: str, flag: str, given: str = None) -> None:
+    """ConfigError, before any work, where `path` cannot become a folder to write into; the message names the
+    flag and what was `given` (default: path)."""
+    probe = os.path.abspath(path)
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe):
+        raise ConfigError(f"{flag} {given or path}: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {given or path}: {probe} is not writable")

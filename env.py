@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import time
 
 import mujoco
@@ -26,45 +25,10 @@ import numpy as np
 from mujoco import batch as mjbatch
 
 from config import ConfigError, check_ranges, default_env_config, load_config, merge_config
+from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_rotate_inverse, restitution_to_dampratio,
+                   robot_spec, yaw_of)
 from stair_aids import StairAids
 from terrain import Terrain, flat_world
-
-ROBOT_XML = os.path.join(os.path.dirname(os.path.abspath(__file__)), "robot.xml")
-
-JOINT_NAMES = ["abad_L", "hip_L", "knee_L", "wheel_L", "abad_R", "hip_R", "knee_R", "wheel_R"]
-LEG = np.array([0, 1, 2, 4, 5, 6])    # position-controlled joints
-WHEEL = np.array([3, 7])              # velocity-controlled joints
-LEFT_LEG, RIGHT_LEG = np.array([0, 1, 2]), np.array([4, 5, 6])
-HIP = np.array([1, 5])
-SENSOR_NAMES = (["imu_gyro", "imu_acc", "imu_quat", "imu_vel"]
-                + [f"{j}_pos" for j in JOINT_NAMES] + [f"{j}_vel" for j in JOINT_NAMES]
-                + [f"{j}_tau" for j in JOINT_NAMES])
-
-
-# ----------------------------------------------------------------------------------------------
-# Small math helpers, vectorized over robots.
-# ----------------------------------------------------------------------------------------------
-def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate world vectors v (N, 3) into the frames of quaternions q (N, 4), w first."""
-    w, u = q[:, :1], q[:, 1:]
-    return v * (2 * w * w - 1) - np.cross(u, v) * 2 * w + u * 2 * np.sum(u * v, axis=1, keepdims=True)
-
-
-def yaw_of(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q.T
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def restitution_to_dampratio(e: np.ndarray) -> np.ndarray:
-    """Damping ratio of MuJoCo's contact spring-damper for a robot restitution e (Table IV).
-
-    MuJoCo has no restitution parameter. The paper trained in IsaacGym, whose default combines the two
-    surfaces' restitutions by their average; with a terrain of restitution 0 the contact rebounds with
-    e/2. A mass-spring-damper of damping ratio z rebounds with exp(-z pi / sqrt(1 - z^2)), so
-    z = -ln(e/2) / sqrt(pi^2 + ln^2(e/2)); e = 0 gives a critically damped contact (z = 1).
-    """
-    le = np.log(np.clip(np.asarray(e) / 2, 1e-12, 0.5))
-    return np.minimum(-le / np.sqrt(np.pi ** 2 + le ** 2), 1.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -101,14 +65,10 @@ class WheelLeggedEnv:
 
         # -- model: robot.xml + the terrain height field -----------------------------------------
         self.terrain = Terrain(flat_world(cfg), self.rng)
-        spec = mujoco.MjSpec.from_file(ROBOT_XML)
-        if sim["wheel_shape"] == "sphere":
-            for side in "LR":
-                g = spec.geom(f"wheel_{side}")
-                g.type = mujoco.mjtGeom.mjGEOM_SPHERE
-                g.size = [g.size[0], 0, 0]
-        elif sim["wheel_shape"] != "cylinder":
-            raise ConfigError(f"env.sim.wheel_shape must be cylinder or sphere, got '{sim['wheel_shape']}'")
+        try:
+            spec = robot_spec(sim["wheel_shape"])
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         self.terrain.add_to_spec(spec)
         self.model = m = spec.compile()
         m.opt.timestep = self.sim_dt

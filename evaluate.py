@@ -12,11 +12,13 @@ import itertools
 import json
 import math
 import os
+import signal
 import sys
 import time
 
 import numpy as np
 
+from config import ConfigError, check_output_dir
 from metrics import (OUTCOME_FELL, OUTCOME_LEFT_LANE, OUTCOME_NAMES, OUTCOME_STALLED, OUTCOME_SUCCESS,
                      MotionAccumulator, SuccessDetector, cca, effective_rank, linear_probe_r2, mean_std,
                      pc_correlation, singular_values)
@@ -587,118 +589,20 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     return results, probe_runs
 
 
-# ----------------------------------------------------------------------------------------------
-# Export for deployment (§IV-D): TorchScript student encoder + actor + normalizer, and policy.json
-# ----------------------------------------------------------------------------------------------
-# What each observation piece is, keyed by env.obs_layout names; the scales come from the config.
-_OBS_PIECES = {
-    "ang_vel": ("base angular velocity in the base frame (gyro), rad/s", "ang_vel"),
-    "projected_gravity": ("gravity unit vector expressed in the base frame (0, 0, -1 when upright)", None),
-    "commands": ("command: forward velocity v_x (m/s), yaw rate omega_z (rad/s)", ("lin_vel_cmd", "ang_vel_cmd")),
-    "leg_joint_pos": ("leg joint positions minus default_joint_pos, rad", None),
-    "joint_vel": ("joint velocities of all joints (wheels included), rad/s", "joint_vel"),
-    "last_actions": ("the policy's previous output after clipping to +-clip_actions (zeros at an episode start)", None),
-}
-
-
-def policy_spec(cfg: dict, ckpt: dict, env) -> dict:
-    """Everything needed to run policy.pt elsewhere, read from the env and the checkpoint config."""
-    import env as envmod
-    ec = cfg["env"]
-    ctl, sc = ec["control"], ec["observation"]["scales"]
-    names = envmod.JOINT_NAMES
-    leg, wheel = [int(i) for i in envmod.LEG], [int(i) for i in envmod.WHEEL]
-    pieces, offset = [], 0
-    for name, size in env.obs_layout:
-        if name not in _OBS_PIECES:
-            raise EvalError(f"export: evaluate.py does not know observation piece {name!r}; update _OBS_PIECES")
-        desc, key = _OBS_PIECES[name]
-        scale = [1.0] * size if key is None else ([float(sc[k]) for k in key] if isinstance(key, tuple)
-                                                  else [float(sc[key])] * size)
-        piece = {"name": name, "offset": offset, "size": size, "scale": scale, "description": desc}
-        if name == "leg_joint_pos":
-            piece["joints"] = [names[i] for i in leg]
-            piece["subtract"] = [float(env.default_joint_pos[i]) for i in leg]
-        if name in ("joint_vel",):
-            piece["joints"] = list(names)
-        pieces.append(piece)
-        offset += size
-    return {
-        "format_version": 1,
-        "variant": ckpt["variant"], "iteration": int(ckpt.get("iteration", -1)),
-        "input": {"name": "obs_history", "shape": [-1, env.history_len, env.num_obs], "dtype": "float32",
-                  "history_len": env.history_len,
-                  "history_order": "oldest first: obs_history[:, -1] is the current o_t, obs_history[:, 0] the "
-                                   "oldest; at an episode start every row holds the first observation",
-                  "normalization": "none needed: policy.pt contains the running-mean/std observation "
-                                   f"normalizer (clip +-{cfg['policy']['obs_clip']}); feed o_t exactly as below",
-                  "trained_with_observation_noise": bool(ec["observation"]["noise"]["enabled"])},
-        "observation": {"size": env.num_obs, "pieces": pieces,
-                        "value": "each entry is scale * (raw quantity - subtract)"},
-        "output": {"name": "action", "shape": [-1, env.num_actions], "dtype": "float32",
-                   "clip": float(ctl["clip_actions"]),
-                   "meaning": {names[i]: ("leg position target: q_target = default_joint_pos + "
-                                          f"{ctl['leg_action_scale']} * clip(a) (rad)") for i in leg}
-                   | {names[i]: f"wheel velocity target: qd_target = {ctl['wheel_action_scale']} * clip(a) (rad/s)"
-                      for i in wheel}},
-        "joint_names": list(names),
-        "default_joint_pos": dict(zip(names, [float(v) for v in env.default_joint_pos])),
-        "action_scale": {"leg_rad": float(ctl["leg_action_scale"]), "wheel_rad_s": float(ctl["wheel_action_scale"])},
-        "pd": {"kp": dict(zip(names, [float(v) for v in env.kp0])), "kd": dict(zip(names, [float(v) for v in env.kd0])),
-               "law": "tau = clip(kp * (q_target - q) + kd * (qd_target - qd), -torque_limit, torque_limit), "
-                      "every physics step with targets held for the whole policy step; legs qd_target = 0, "
-                      "wheels kp = 0"},
-        "torque_limit": dict(zip(names, [float(v) for v in env.torque_limit])),
-        "rates": {"sim_dt_s": float(env.sim_dt), "decimation": int(env.decimation), "control_dt_s": float(env.dt),
-                  "control_hz": round(1.0 / env.dt, 6), "sim_hz": round(1.0 / env.sim_dt, 6)},
-    }
-
-
-def deployed_module(agent):
-    """nn.Module obs_history (B, H, num_obs) -> action (B, 8): normalizer, student encoder, actor."""
-    import torch
-    from torch import nn
-
-    class DeployedPolicy(nn.Module):
-        def __init__(self, norm, encoder, actor):
-            super().__init__()
-            self.norm, self.encoder, self.actor = norm, encoder, actor
-
-        def forward(self, obs_history: torch.Tensor) -> torch.Tensor:
-            h = self.norm(obs_history)
-            # the current o_t is the newest history row (the env's contract: last row == obs)
-            return self.actor(self.encoder(h), h[:, -1])
-
-    return DeployedPolicy(copy.deepcopy(agent.obs_norm), copy.deepcopy(agent.student_encoder),
-                          copy.deepcopy(agent.actor)).cpu().float().eval()
-
-
-def export_policy(path: str, out_dir: str, log=print) -> list:
-    """DIR/policy.pt (TorchScript, CPU) and DIR/policy.json for the checkpoint at `path`."""
-    import warnings
-    import torch
+def export_checkpoint(path: str, out_dir: str, log=print) -> list:
+    """--export: export.export_policy for the checkpoint at `path` (policy.pt, policy.json, robot_trained.xml)."""
+    import export
     cfg, agent, ckpt = load_agent(path)
-    if agent.student_encoder is None:
-        raise EvalError(f"method {agent.method!r} has no student encoder: its policy needs privileged input "
-                        "and cannot be deployed")
     c = copy.deepcopy(cfg["env"])
     c["terrain"]["mode"] = "flat"  # only the layouts and actuation are read; flat builds fastest
     env = make_env(c, 1, 0, ckpt)
-    spec = policy_spec(cfg, ckpt, env)
-    module = deployed_module(agent)
-    example = torch.zeros(1, env.history_len, env.num_obs)
-    os.makedirs(out_dir, exist_ok=True)
-    with warnings.catch_warnings():
-        # torch 2.x marks TorchScript deprecated; it is still what libtorch/C++ deployments load
-        warnings.simplefilter("ignore", DeprecationWarning)
-        with torch.no_grad():
-            traced = torch.jit.trace(module, example)
-        traced.save(os.path.join(out_dir, "policy.pt"))
-    with open(os.path.join(out_dir, "policy.json"), "w") as f:
-        json.dump(spec, f, indent=1)
-    log(f"exported {out_dir}/policy.pt and policy.json ({spec['variant']}, input (B, {env.history_len}, "
-        f"{env.num_obs}) -> action (B, {env.num_actions}))")
-    return ["policy.pt", "policy.json"]
+    try:
+        files = export.export_policy(cfg, agent, ckpt, env, out_dir)
+    except ValueError as e:
+        raise EvalError(str(e)) from None
+    log(f"exported {out_dir}/: {', '.join(files)} ({ckpt['variant']}, input (B, {env.history_len}, {env.num_obs}) "
+        f"-> action (B, {env.num_actions}))")
+    return files
 
 
 # ----------------------------------------------------------------------------------------------
@@ -839,19 +743,6 @@ def _default_out(ckpt_path: str) -> str:
         run = os.path.dirname(folder) if os.path.basename(folder) == "checkpoints" else folder
         stem = f"{os.path.basename(run)}-{stem}"
     return os.path.join("runs", f"eval-{stem}")
-
-
-def check_out_dir(path: str, flag: str = "--out") -> None:
-    """EvalError, before any work, where `path` cannot become a folder we write into."""
-    probe = os.path.abspath(path)
-    if os.path.exists(probe) and not os.path.isdir(probe):
-        raise EvalError(f"{flag} {path}: exists and is not a folder")
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.path.isdir(probe):
-        raise EvalError(f"{flag} {path}: {probe} is a file, not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise EvalError(f"{flag} {path}: {probe} is not writable")
 
 
 def check_checkpoint_path(path: str) -> None:
@@ -1025,6 +916,13 @@ def main(argv=None) -> int:
     if a.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first mujoco import
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    interrupted = {"signal": signal.SIGINT}
+
+    def on_term(signum, frame):                    # SIGTERM ends it as Ctrl-C does (exit 128 + signal, as train.py)
+        interrupted["signal"] = signum
+        raise KeyboardInterrupt
+
+    old_term = signal.signal(signal.SIGTERM, on_term)
     import torch
     # batch-1..2000 MLPs gain nothing from intra-op threads, and their spin-waits fight the physics
     # threads for the cores (measured: 2.7 ms per tiny matmul on a busy 2-core machine)
@@ -1034,9 +932,9 @@ def main(argv=None) -> int:
             check_checkpoint_path(path)
         for flag, path in (("--out", a.out), ("--export", a.export)):
             if path:
-                check_out_dir(path, flag)
+                check_output_dir(path, flag)
         if a.video:
-            check_out_dir(os.path.dirname(a.video) or ".", "--video")
+            check_output_dir(os.path.dirname(a.video) or ".", "--video", a.video)
         if a.compare:
             out = a.out or "compare"
             check_same_robot([_robot_of(path) for path in a.compare])  # before hours of evaluation
@@ -1054,7 +952,7 @@ def main(argv=None) -> int:
             reference_hop_report(a, log)
             actions = True
         if a.export:
-            export_policy(a.checkpoint, a.export, log)
+            export_checkpoint(a.checkpoint, a.export, log)
             actions = True
         if a.video:
             render_video(a.video, a.checkpoint, a.policy, a.seed, overrides=a.set, log=log)
@@ -1064,15 +962,18 @@ def main(argv=None) -> int:
             actions = True
         if not actions:
             out = a.out or _default_out(a.checkpoint)
-            check_out_dir(out)
+            check_output_dir(out, "--out")
             _results_for(a.checkpoint, out, a, log)
         return 0
-    except EvalError as e:
+    except (EvalError, ConfigError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("evaluate.py: interrupted", file=sys.stderr)
-        return 130
+        # results are written at the end only: an interrupted evaluation leaves no partial output behind
+        print("evaluate.py: interrupted; nothing written", file=sys.stderr)
+        return 128 + interrupted["signal"]
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Stair aids, env side: stepping-aid rewards, the reference hop and the stall termination (not in the paper).
 
-None of this is in the paper (README "Choices"): in its config every aid term weighs 0 and stall_time_s is 0, and
+None of this is in the paper (docs/choices.md): in its config every aid term weighs 0 and stall_time_s is 0, and
 then the aids change nothing. WheelLeggedEnv holds one StairAids (`env.aids`) and calls it at marked points of its
 step and reset; the reward terms `_reward_<name>` here are weighted by env.rewards.scales like Table III's.
 """
@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from config import ConfigError
+from robot import HIP, KNEE
 
-HIP, KNEE = np.array([1, 5]), np.array([2, 6])   # hip_L/R, knee_L/R: indices of env.JOINT_NAMES and the actions
 RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 
 

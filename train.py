@@ -30,7 +30,7 @@ import yaml
 import checkpoint
 import dynawm
 import schedule
-from config import ConfigError, apply_overrides, load_config, upgrade_config
+from config import ConfigError, apply_overrides, check_output_dir, load_config, upgrade_config
 from env import WheelLeggedEnv
 from metrics import pc_correlation
 
@@ -308,6 +308,32 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+# what the networks' shapes follow: a resume may not change these (--new-student: but the student's)
+NETWORK_KEYS = ("policy.", "algorithm.method", "algorithm.world_model", "algorithm.momentum_target",
+                "algorithm.world_model_sees_action", "env.observation.")
+STUDENT_KEYS = ("policy.student_encoder", "policy.predictor", "env.observation.history_len")
+
+
+def flat_items(cfg: dict, prefix: str = ""):
+    """(dotted key, value) of every leaf of a config."""
+    for k, v in cfg.items():
+        if isinstance(v, dict):
+            yield from flat_items(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def check_same_networks(old: dict, new: dict, new_student: bool) -> None:
+    """One-line ConfigError naming the first key a resume changes that the networks' shapes follow."""
+    mine = dict(flat_items(new))
+    for key, value in flat_items(old):
+        if key.startswith(NETWORK_KEYS) and not (new_student and key.startswith(STUDENT_KEYS)) \
+                and key in mine and mine[key] != value:
+            raise ConfigError(f"--resume: the checkpoint has {key}={value!r}, this run {mine[key]!r}; the networks "
+                              "cannot change on resume" + (" (--new-env --new-student starts the student afresh)"
+                                                           if key.startswith(STUDENT_KEYS) else ""))
+
+
 def restore_optimizers(trainer, states: dict, old_alg: dict, skip=()) -> None:
     """Load the optimizer states of a checkpoint or of the previous stage into `trainer`. An optimizer the
     states lack starts afresh, as does the imitation step's when its networks changed (hop_bc_actor_only)."""
@@ -334,6 +360,11 @@ class Run:
         self.k = schedule.stage_index(self.stages, ckpt["iteration"] if ckpt else 0)
         self.cfg = cfg = self.configs[self.k]
         run = cfg["runner"]
+        if ckpt is not None:
+            check_same_networks(upgrade_config(ckpt["config"])[0], cfg, args.new_student)
+        self.dir = args.run_dir or os.path.join(run["run_root"], f"{datetime.datetime.now():%Y%m%d-%H%M%S}-"
+                                                                 f"{dynawm.variant_name(cfg)}")
+        check_output_dir(self.dir, "--run-dir")
         device = run["device"] if run["device"] != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"runner.device={device} but CUDA is not available")
@@ -371,8 +402,8 @@ class Run:
                 self.obs = env.get_observations()
         else:
             self.obs = env.reset()
-        self.dir = args.run_dir or os.path.join(run["run_root"], f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{self.variant}")
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
+        self.created_dir = not os.path.exists(self.dir)       # a run that fails before its first iteration removes it
         os.makedirs(self.ckpt_dir, exist_ok=True)
         with open(os.path.join(self.dir, "config.yaml"), "w") as f:   # --config of this file reruns the run
             yaml.safe_dump(self.base, f, sort_keys=False)
@@ -423,12 +454,12 @@ class Run:
         """Iterations start+1 .. runner.iterations; returns the process exit code."""
         run, stats = self.cfg["runner"], self.stats
         last = os.path.join(self.ckpt_dir, "last.pt")
-        stop = {"requested": False}
+        stop = {"requested": 0}                         # the signal number once one came
 
         def on_sigint(signum, frame):
             if stop["requested"]:                       # second Ctrl-C: leave now, the last checkpoint stays
                 raise KeyboardInterrupt
-            stop["requested"] = True
+            stop["requested"] = signum
             print(f"\n{signal.Signals(signum).name}: finishing this iteration, then saving "
                   "(Ctrl-C again: quit without saving)", file=sys.stderr)
 
@@ -444,6 +475,7 @@ class Run:
             self.stages, total) + 1])
         print(f"run folder: {self.dir}  ({self.variant}, {self.env.num_envs} robots, {self.device}; "
               f"schedule {run['schedule'] or '-'}: {plan})", file=sys.stderr)
+        done = self.start                               # the last iteration logged
         try:
             if limit_s is not None and self.wall_s() >= limit_s:
                 print(f"time limit: the checkpoint has {self.wall_s():.0f} s of training >= runner.max_wall_min "
@@ -478,6 +510,7 @@ class Run:
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
                 self.log.write(row)
+                done = it
                 if bar is not None:
                     bar.update(1)
                     # ep_return: metrics.csv's, the mean return of the episodes that ended in this iteration
@@ -498,28 +531,41 @@ class Run:
                     print(f"time limit: {row['wall_s']:.0f} s of training >= runner.max_wall_min "
                           f"{run['max_wall_min']}; saved iteration {it} to {last} and final.pt", file=sys.stderr)
                     return 0
-                if stop["requested"]:
+                if stop["requested"]:                   # 128 + the signal, as a shell reports it: 130 for Ctrl-C
                     print(f"interrupted: saved iteration {it} to {last}", file=sys.stderr)
-                    return 0
+                    return 128 + stop["requested"]
             print(f"done: {final}\nnext: python evaluate.py {final}", file=sys.stderr)
             return 0
         except KeyboardInterrupt:
-            print(f"\nquit without saving; the last checkpoint stays in {self.ckpt_dir}", file=sys.stderr)
-            return 130
+            kept = f"the last checkpoint stays in {self.ckpt_dir}" if os.path.isfile(last) else "no checkpoint written"
+            print(f"\nquit without saving; {kept}", file=sys.stderr)
+            return 128 + (stop["requested"] or signal.SIGINT)
         finally:
             for sig, handler in old_handlers.items():
                 signal.signal(sig, handler)
             if bar is not None:
                 bar.close()
+            if self.created_dir and done == self.start:  # nothing done: no empty run folder is left behind
+                shutil.rmtree(self.dir, ignore_errors=True)
 
 
 def main(argv=None) -> int:
     """CLI entry point. Bad input (config key, checkpoint, flag combination) ends with one line, no traceback."""
     args = parse_args(argv)
+    for flag in ("iterations", "num_envs"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            print(f"error: --{flag.replace('_', '-')} must be a positive integer, got {getattr(args, flag)}",
+                  file=sys.stderr)
+            return 2
     if args.plot:
         missing = [d for d in args.plot if not os.path.isfile(os.path.join(d, "metrics.csv"))]
         if missing:
             print(f"error: no metrics.csv in {', '.join(missing)}", file=sys.stderr)
+            return 2
+        try:
+            check_output_dir(os.path.dirname(args.out) or ".", "--out", args.out)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
             return 2
         plot_curves([os.path.join(d, "metrics.csv") for d in args.plot], args.out,
                     [os.path.basename(os.path.normpath(d)) for d in args.plot])

@@ -23,7 +23,7 @@ SMALL = ["policy.teacher_encoder=[16]", "policy.student_encoder=[16]", "policy.a
 
 
 # each method with the keys it requires (cts, rma and robust: no world model, no momentum target)
-METHODS_OFF = {"dynawm": (), **{m: (f"algorithm.method={m}", "algorithm.world_model=off",
+METHODS_OFF = {"dynawm": (), **{m: (f"algorithm.method={m}", "algorithm.world_model='off'",
                                     "algorithm.momentum_target=false") for m in ("cts", "rma", "robust")}}
 
 
@@ -346,7 +346,7 @@ def test_non_finite_loss_names_the_loss():
     buf.next_priv[0, 3, 0] = float("nan")
     with pytest.raises(D.NonFiniteLoss, match="loss_pred is nan"):
         tr.update(buf)
-    cfg, ag, tr = make(8, "algorithm.world_model=off")
+    cfg, ag, tr = make(8, "algorithm.world_model='off'")
     buf = _rollout(tr, FakeEnv())
     buf.rewards[0, 3] = float("inf")
     with pytest.raises(D.NonFiniteLoss, match="loss_ppo"):

@@ -8,6 +8,7 @@ import pytest
 
 import config as C
 import env as E
+import robot as R
 import stair_aids as SA
 import terrain as TR
 
@@ -31,11 +32,11 @@ HOP_REF = ("env.rewards.hop_ref_zones=[0.2,0.1,0.04]", "env.rewards.hop_ref_knee
 # env.py: robot model, observations, Table III rewards, resets, randomization, state
 # ----------------------------------------------------------------------------------------------
 def test_model_names_and_order():
-    m = mujoco.MjModel.from_xml_path(E.ROBOT_XML)
+    m = mujoco.MjModel.from_xml_path(R.ROBOT_XML)
     joints = [m.joint(i).name for i in range(m.njnt)]
-    assert joints == ["root"] + E.JOINT_NAMES
-    assert [m.actuator(i).name for i in range(m.nu)] == E.JOINT_NAMES
-    assert [m.sensor(i).name for i in range(m.nsensor)] == E.SENSOR_NAMES
+    assert joints == ["root"] + R.JOINT_NAMES
+    assert [m.actuator(i).name for i in range(m.nu)] == R.JOINT_NAMES
+    assert [m.sensor(i).name for i in range(m.nsensor)] == R.SENSOR_NAMES
     assert m.opt.timestep == pytest.approx(0.005)
     assert sum(m.body_mass) == pytest.approx(22.263, abs=1e-3)   # TRON1's masses
     # default pose: wheels 0.28 m apart, touching the ground, directly under the hips
@@ -246,7 +247,7 @@ def test_unstable_simulation_is_reset_and_counted():
 
 def test_restitution_mapping():
     # e = 0 is a critically damped contact; e/2 = 0.5 rebounds: z = ln 2 / sqrt(pi^2 + ln^2 2)
-    z = E.restitution_to_dampratio(np.array([0.0, 1.0]))
+    z = R.restitution_to_dampratio(np.array([0.0, 1.0]))
     assert z[0] == pytest.approx(1.0, abs=1e-2)
     assert z[1] == pytest.approx(math.log(2) / math.sqrt(math.pi ** 2 + math.log(2) ** 2))
 
@@ -254,7 +255,7 @@ def test_restitution_mapping():
 def test_heading_command_steers_with_clipped_gain():
     e = make_env(3, overrides=FLAT)
     e.reset()
-    yaw = E.yaw_of(e.base_quat)
+    yaw = R.yaw_of(e.base_quat)
     # errors +1 rad, -0.2 rad, and -6 rad which wraps to 2*pi - 6 = +0.2832 rad
     e.heading_cmd[:] = yaw + np.array([1.0, -0.2, -6.0])
     e._update_heading_command()

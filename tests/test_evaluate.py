@@ -15,6 +15,7 @@ import dynawm  # noqa: E402
 import config as C  # noqa: E402
 import env as E  # noqa: E402
 import evaluate as ev  # noqa: E402
+import export  # noqa: E402
 import metrics  # noqa: E402
 import report  # noqa: E402
 
@@ -201,7 +202,7 @@ def test_policy_json_rebuilds_the_env_observation(trained_ckpt, tmp_path):
     cfg, agent, ckpt = checkpoint.load_checkpoint(trained_ckpt)
     c = ev.scene_env_cfg(cfg["env"], [report._lane(0.32, 0.16, 10)], 0.5, 30.0)
     env = ev.make_env(c, 3, 1, ckpt)
-    spec = ev.policy_spec(cfg, ckpt, env)
+    spec = export.policy_spec(cfg, ckpt, env, export.trained_model_xml(cfg["env"]))
     env.reset()
     rng = np.random.default_rng(1)
     for _ in range(10):

@@ -118,7 +118,7 @@ def test_ctrl_c_saves_and_exits_cleanly(tmp_path, sig):
         time.sleep(0.2)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 128 + sig, err[-2000:]              # 130 for Ctrl-C, as evaluate.py
     assert "Traceback" not in err and "interrupted: saved iteration" in err
     ck = torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)
     assert ck["iteration"] == len(rows(d)) < 1000

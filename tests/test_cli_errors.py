@@ -1,0 +1,59 @@
+"""Bad input to train.py and evaluate.py: one line naming the problem, exit code 2, before any work, nothing left
+behind; one subprocess per class of bad input."""
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--num-envs", "8", "--no-progress", "--schedule", "paper", "--set", "env.sim.nthread=1",
+        "--set", "runner.torch_threads=1", "--set", "algorithm.num_steps=4"]
+
+
+def run(script, *args):
+    return subprocess.run([sys.executable, os.path.join(ROOT, script), *args], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+
+@pytest.fixture(scope="module")
+def full_ckpt(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("full") / "run")
+    proc = run("train.py", *TINY, "--iterations", "1", "--run-dir", d)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return os.path.join(d, "checkpoints", "last.pt")
+
+
+def cases(tmp, ckpt):
+    a_file = os.path.join(tmp, "a_file")
+    with open(a_file, "w") as f:
+        f.write("not a folder")
+    fresh = os.path.join(tmp, "fresh")
+    return [  # (script, args, the line's text, a path that must not exist afterwards)
+        ("train.py", [*TINY, "--set", "algorithm.tau=abc", "--run-dir", fresh], "algorithm.tau='abc': expected a number"),
+        ("train.py", [*TINY, "--set", "algorithm.tau=1.5", "--run-dir", fresh], "algorithm.tau=1.5: must lie in [0.0, 1.0]"),
+        ("train.py", [*TINY, "--set", "runner.num_envs=1.5", "--run-dir", fresh], "runner.num_envs=1.5: expected an integer"),
+        ("train.py", [*TINY, "--set", "env.episode_length_s=abc", "--run-dir", fresh],
+         "env.episode_length_s='abc': expected a number"),
+        ("train.py", [*TINY, "--iterations", "0", "--run-dir", fresh], "--iterations must be a positive integer, got 0"),
+        ("train.py", [*TINY, "--iterations", "1", "--run-dir", os.path.join(a_file, "run")], "a_file is a file, not a folder"),
+        ("train.py", ["--plot", os.path.dirname(os.path.dirname(ckpt)), "--out", os.path.join(a_file, "c.png")],
+         "a_file is a file, not a folder"),
+        ("train.py", ["--resume", ckpt, "--wm", "mlp", "--iterations", "2", "--no-progress", "--run-dir", fresh],
+         "--resume: the checkpoint has algorithm.world_model='res', this run 'mlp'"),
+        ("evaluate.py", [ckpt, "--quick", "--out", os.path.join(a_file, "out")], "a_file is a file, not a folder"),
+        ("evaluate.py", [os.path.dirname(ckpt), "--quick", "--out", fresh], "is a folder, not a checkpoint file"),
+        ("evaluate.py", [ckpt, "--quick", "--set", "env.episode_length_s=abc", "--out", fresh],
+         "env.episode_length_s='abc': expected a number"),
+    ]
+
+
+def test_bad_input_is_one_line_exit_2_and_leaves_nothing(tmp_path, full_ckpt):
+    todo = cases(str(tmp_path), full_ckpt)
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        procs = list(pool.map(lambda c: run(c[0], *c[1]), todo))
+    for (script, args, needle), proc in zip(todo, procs):
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], (script, args, proc.stderr[-1500:])
+    assert not os.path.exists(tmp_path / "fresh")                  # no run folder, no output folder
