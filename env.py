@@ -50,7 +50,9 @@ class WheelLeggedEnv:
     The student's input is the history of o_t, `obs_history` (N, H, 30), oldest first.
     """
 
-    def __init__(self, cfg_env: dict, num_envs: int, seed: int = 0):
+    def __init__(self, cfg_env: dict, num_envs: int, seed: int = 0, privileged: bool = True):
+        """`privileged` False (an evaluation of the deployed student) skips s_t: no height scan, no "privileged"
+        observation, no final_privileged, the same random draws otherwise."""
         self.cfg = cfg = merge_config(default_env_config(), cfg_env, "env.")
         check_ranges(cfg, "env.")
         self.num_envs = N = int(num_envs)
@@ -62,6 +64,7 @@ class WheelLeggedEnv:
         self.dt = self.sim_dt * self.decimation
         self.max_episode_length = int(np.ceil(cfg["episode_length_s"] / self.dt))
         self.history_len = cfg["observation"]["history_len"]
+        self.privileged = privileged
 
         # -- model: robot.xml + the terrain height field -----------------------------------------
         self.terrain = Terrain(flat_world(cfg), self.rng)
@@ -198,12 +201,13 @@ class WheelLeggedEnv:
         """Reset every robot; return the observation dict."""
         self._reset_robots(np.arange(self.num_envs))
         self._update_heading_command()
-        return self._observe(np.arange(self.num_envs), self._height_scan())
+        return self._observe(np.arange(self.num_envs), self._height_scan() if self.privileged else None)
 
-    def step(self, actions: np.ndarray):
+    def step(self, actions: np.ndarray, active: np.ndarray = None):
         """Apply actions (N, 8) for one policy step (decimation physics steps).
 
-        Returns (obs, reward, done, info), described in README.md ("The environment", API).
+        Returns (obs, reward, done, info), described in docs/reference.md. `active` (N bools; evaluation) steps only
+        those robots: the others stand frozen, neither simulated nor ended nor reset, and cost no physics.
         """
         cfg = self.cfg
         clip = cfg["control"]["clip_actions"]
@@ -216,6 +220,7 @@ class WheelLeggedEnv:
         kd = self.kd0 * self.kd_factor[:, None]
 
         unstable = np.zeros(self.num_envs, bool)
+        frozen = np.zeros(self.num_envs, bool) if active is None else ~np.asarray(active, bool)
         for _ in range(self.decimation):
             q = self._qpos[:, self.joint_qpos]
             qd = self._qvel[:, self.joint_dof]
@@ -223,8 +228,8 @@ class WheelLeggedEnv:
             tau = kp * (q_target - q) + kd * (qd_target - qd)
             self.torques = np.clip(tau, -self.torque_limit, self.torque_limit) * self.motor_strength[:, None]
             self._ctrl[:] = self.torques
-            unstable |= self._physics_step(unstable)
-        self._expected_time += self.decimation * self.sim_dt
+            unstable |= self._physics_step(unstable | frozen)
+        self._expected_time[~frozen] += self.decimation * self.sim_dt
 
         self._refresh_state()
         # MuJoCo may reset an unstable simulation by itself (time back to 0, robot at qpos0): catch it
@@ -232,7 +237,7 @@ class WheelLeggedEnv:
         unstable |= ~np.isfinite(self._qvel).all(1) | (np.abs(self._qvel).max(1) > cfg["termination"]["max_qvel"])
         unstable |= ~np.isfinite(self._qpos).all(1)
 
-        self.episode_step += 1
+        self.episode_step += ~frozen
         self.command_timer += self.dt
         self.commanded_distance += np.abs(self.commands[:, 0]) * self.dt
         self.aids.after_physics()        # stair aids: the wheels' flight times, the stall timer
@@ -247,13 +252,15 @@ class WheelLeggedEnv:
 
         time_out = self.episode_step >= self.max_episode_length
         terminated = self._terminated() | unstable
-        done = terminated | time_out
-        time_out &= ~terminated
+        done = (terminated | time_out) & ~frozen
+        time_out &= ~terminated & ~frozen
 
         # the final privileged state of every robot, before any reset (timeout bootstrapping, WM targets)
-        scan = self._height_scan()
-        final_priv = self._privileged(self._proprio(clean=True), scan)
-        final_priv[unstable] = 0.0
+        scan = final_priv = None
+        if self.privileged:
+            scan = self._height_scan()
+            final_priv = self._privileged(self._proprio(clean=True), scan)
+            final_priv[unstable] = 0.0
 
         info = {"time_outs": time_out, "final_privileged": final_priv, "episode": {}, "unstable": unstable,
                 "num_unstable": int(unstable.sum())}
@@ -262,7 +269,8 @@ class WheelLeggedEnv:
             info["episode"] = self._episode_stats(ids)
             self._update_curriculum(ids)
             self._reset_robots(ids)
-            scan[ids] = self._height_scan(ids)
+            if self.privileged:
+                scan[ids] = self._height_scan(ids)
 
         resample = np.flatnonzero(self.command_timer >= self.cfg["commands"]["resample_time_s"])
         if len(resample):
@@ -276,12 +284,13 @@ class WheelLeggedEnv:
         obs = self._observe(ids, scan)
         # a robot that goes on has s_{t+1} = the next privileged observation, with the command updated above
         # (resample, heading controller); built before that update, its command entries were one step old
-        final_priv[~done] = self.last_obs["privileged"][~done]
+        if self.privileged:
+            final_priv[~done] = self.last_obs["privileged"][~done]
         info["terrain_level"] = float(self.terrain_level.mean())
         return obs, reward.astype(np.float32), done, info
 
     def _physics_step(self, failed: np.ndarray) -> np.ndarray:
-        """One mj_step of every healthy simulation; returns the mask of simulations that raised."""
+        """One mj_step of every simulation not `failed` (unstable, or frozen); returns the mask of those that raised."""
         try:
             if failed.any():
                 self.batch.step(ids=np.flatnonzero(~failed))
@@ -361,14 +370,14 @@ class WheelLeggedEnv:
         ], 1).astype(np.float32)
 
     def _observe(self, reset_ids, scan) -> dict:
-        clean = self._proprio(clean=True)
         obs = self._proprio(clean=False).astype(np.float32)
         self.obs_history[:, :-1] = self.obs_history[:, 1:]
         self.obs_history[:, -1] = obs
         if len(reset_ids):   # a fresh episode's history is its first observation repeated
             self.obs_history[reset_ids] = obs[reset_ids, None]
-        self.last_obs = {"obs": obs, "obs_history": self.obs_history.copy(),
-                         "privileged": self._privileged(clean, scan)}
+        self.last_obs = {"obs": obs, "obs_history": self.obs_history.copy()}
+        if self.privileged:
+            self.last_obs["privileged"] = self._privileged(self._proprio(clean=True), scan)
         return self.get_observations()
 
     def get_observations(self) -> dict:

@@ -74,17 +74,21 @@ def choose_policy(agent, policy: str | None) -> str:
 
 
 def make_actor(agent, policy: str):
-    """obs dict -> (N, 8) float32 deterministic actions of the chosen policy."""
+    """(obs dict, active mask or None) -> (N, 8) float32 deterministic actions of the chosen policy; robots not
+    active (decided, frozen) get zeros and cost no network pass."""
     import torch
 
     @torch.no_grad()
-    def act(obs: dict) -> np.ndarray:
-        o = torch.from_numpy(obs["obs"])
+    def act(obs: dict, active=None) -> np.ndarray:
+        rows = slice(None) if active is None else np.flatnonzero(active)
+        out = np.zeros((obs["obs"].shape[0], 8), np.float32)
+        o = torch.from_numpy(obs["obs"][rows])
         if policy == "teacher":
-            a = agent.act_teacher(torch.from_numpy(obs["privileged"]), o)
+            a = agent.act_teacher(torch.from_numpy(obs["privileged"][rows]), o)
         else:
-            a = agent.act_student(torch.from_numpy(obs["obs_history"]), o)
-        return a.numpy().astype(np.float32)
+            a = agent.act_student(torch.from_numpy(obs["obs_history"][rows]), o)
+        out[rows] = a.numpy()
+        return out
 
     return act
 
@@ -107,13 +111,27 @@ def _with_overrides(c: dict, overrides) -> dict:
         raise EvalError(str(e)) from None
 
 
+def eval_base(cfg_env: dict) -> dict:
+    """A copy of the checkpoint's env config for a test: physics on all cores, whatever the training used
+    (a training beside another one ran with env.sim.nthread=1), and the stair aids' reward terms off; --set
+    env.sim.nthread=N still applies."""
+    import stair_aids
+    c = copy.deepcopy(cfg_env)
+    c["sim"]["nthread"] = 0
+    scales = c["rewards"]["scales"]
+    for name in scales:                       # training aids' rewards: a test reads none, and they cost time
+        if hasattr(stair_aids.StairAids, f"_reward_{name}"):
+            scales[name] = 0.0
+    return c
+
+
 def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: float, friction=None,
                   noise: bool = False, randomize: bool = False, overrides=(), start_x=None) -> dict:
     """The checkpoint's env config turned into an evaluation scene: stairs lanes, fixed forward
     command (and heading +x where the checkpoint trained on heading commands), no curriculum;
     noise and randomization off unless asked; `friction` = [lo, hi] draws only friction (the other
     randomized parameters held at their nominal values); `start_x` moves the spawn point along the run-up."""
-    c = copy.deepcopy(cfg_env)
+    c = eval_base(cfg_env)
     c["terrain"]["mode"] = "stairs"
     c["terrain"]["curriculum"] = False
     c["terrain"]["stairs"] = stairs_scene()
@@ -148,7 +166,7 @@ def scene_env_cfg(cfg_env: dict, lanes: list, command_vx: float, episode_s: floa
     return c
 
 
-def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict):
+def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict, privileged: bool = True):
     """Build the env and check that it is the one the checkpoint was trained for.
 
     The stall termination is switched off: it is a training aid of the stairs-practice stages (not in the paper),
@@ -159,7 +177,7 @@ def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict):
     import env as envmod
     cfg_env = {**cfg_env, "termination": {**cfg_env["termination"], "stall_time_s": 0.0}}
     try:
-        env = envmod.WheelLeggedEnv(cfg_env, num_envs, seed=seed)
+        env = envmod.WheelLeggedEnv(cfg_env, num_envs, seed=seed, privileged=privileged)
     except config.ConfigError as e:
         raise EvalError(f"incompatible config: the checkpoint's env config fails here ({e})") from None
     for name, mine in (("obs_layout", env.obs_layout), ("privileged_layout", env.privileged_layout)):
@@ -188,27 +206,33 @@ def stairs_steps(lanes: list, command_vx: float, dt: float, start_x=None) -> int
 
 class Progress:
     """One tqdm bar over a whole evaluation, in policy steps with an ETA; a section that ends before its
-    planned steps (every robot decided) fills the rest of its share at its end."""
+    planned steps (every robot decided) fills the rest of its share at its end. It also keeps, per section
+    kind, the wall time and the robot control steps simulated (the work: frozen robots cost none)."""
 
     def __init__(self, total: int, enabled: bool = True):
         from tqdm import tqdm
         self.bar = tqdm(total=total, unit="step", disable=not enabled, dynamic_ncols=True, file=sys.stderr)
-        self.left = 0
+        self.left, self.kind, self.t0 = 0, None, time.perf_counter()
+        self.wall_s, self.robot_steps = {}, {}
 
-    def section(self, name: str, planned: int) -> "Progress":
+    def section(self, name: str, planned: int, kind: str) -> "Progress":
         self.end()
-        self.left = planned
+        self.left, self.kind, self.t0 = planned, kind, time.perf_counter()
         self.bar.set_description(name)
         return self
 
-    def step(self) -> None:
+    def step(self, robots: int) -> None:
+        """One policy step of `robots` simulated robots."""
+        self.robot_steps[self.kind] = self.robot_steps.get(self.kind, 0) + int(robots)
         if self.left > 0:
             self.bar.update(1)
             self.left -= 1
 
     def end(self) -> None:
+        if self.kind is not None:
+            self.wall_s[self.kind] = self.wall_s.get(self.kind, 0.0) + time.perf_counter() - self.t0
         self.bar.update(self.left)
-        self.left = 0
+        self.left, self.kind = 0, None
 
     def close(self) -> None:
         self.end()
@@ -232,7 +256,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
     episode_s = p["time_factor"] * longest / v * 1.1 + 1.0  # the env's own time-out never comes first
     c = scene_env_cfg(cfg_env, lanes, v, episode_s, friction, noise, randomize, overrides)
     n = len(lanes) * agents_per_lane
-    env = make_env(c, n, seed, ckpt)
+    env = make_env(c, n, seed, ckpt, privileged=policy == "teacher")     # the student needs no s_t
     act = make_actor(agent, policy)
     obs = env.reset()
     x0, y0 = env.base_pos[:, 0].copy(), env.base_pos[:, 1].copy()
@@ -246,7 +270,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
     motion = MotionAccumulator(n)
     while not det.finished:
         active = det.active
-        obs, _, done, info = env.step(act(obs))
+        obs, _, done, info = env.step(act(obs, active), active=active)   # decided robots stand frozen: no physics
         x = env.base_pos[:, 0]
         in_window = active & ~done & (x >= window_lo) & (x < goal)
         motion.update(env.joint_pos, env.torques, env.joint_vel, env.base_lin_acc, in_window)
@@ -254,7 +278,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
         if on_step is not None:
             on_step(env)
         if progress is not None:
-            progress.step()
+            progress.step(active.sum())
     return {"lane": env.terrain_type.copy(), "outcome": det.outcome.copy(),
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
@@ -314,11 +338,11 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
              randomize=False, overrides=(), progress=None) -> dict:
     """Flat-ground command tracking: each robot's first episode under the training command ranges.
 
-    Returns the mean over robots and steps of the two tracking terms' values (Table III's exp
-    kernels: 1 is perfect tracking, so these are fractions of their maximum) and the percentage of
-    robots whose episode ended in a termination rather than the time limit.
+    Returns per robot the mean over its steps of the two tracking terms' values (Table III's exp
+    kernels: 1 is perfect tracking, so these are fractions of their maximum) and 100 where its episode
+    ended in a termination rather than the time limit, else 0 (flat_means averages them).
     """
-    c = copy.deepcopy(cfg_env)
+    c = eval_base(cfg_env)
     c["terrain"]["mode"] = "flat"
     c["terrain"]["curriculum"] = False
     c["terrain"]["stairs"] = stairs_scene()   # unused on flat ground; current keys, so --set env.terrain.stairs.* applies
@@ -326,24 +350,38 @@ def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, see
     c["observation"]["noise"]["enabled"] = bool(noise)
     c["randomization"]["enabled"] = bool(randomize)
     c = _with_overrides(c, overrides)
-    env = make_env(c, num_agents, seed, ckpt)
+    env = make_env(c, num_agents, seed, ckpt, privileged=policy == "teacher")
     act = make_actor(agent, policy)
     obs = env.reset()
     active, fell = np.ones(num_agents, bool), np.zeros(num_agents, bool)
     lin, ang, steps = np.zeros(num_agents), np.zeros(num_agents), np.zeros(num_agents)
     while active.any():
-        obs, _, done, info = env.step(act(obs))
+        obs, _, done, info = env.step(act(obs, active), active=active)   # robots whose episode ended stand frozen
         live = active & ~done          # the state after a done belongs to the next episode
         lin += np.where(live, env._reward_tracking_lin_vel(), 0.0)
         ang += np.where(live, env._reward_tracking_ang_vel(), 0.0)
         steps += live
+        if progress is not None:
+            progress.step(active.sum())
         fell |= active & done & ~info["time_outs"]
         active &= ~done
-        if progress is not None:
-            progress.step()
     steps = np.maximum(steps, 1)
-    return {"tracking_lin_vel": float(np.mean(lin / steps)), "tracking_ang_vel": float(np.mean(ang / steps)),
-            "fell": 100.0 * float(fell.mean())}
+    return {"tracking_lin_vel": lin / steps, "tracking_ang_vel": ang / steps, "fell": 100.0 * fell}
+
+
+def split_runs(out: dict, run_of: np.ndarray, runs: int) -> list:
+    """Per-run copies of a runner's per-robot (or per-sample) arrays, `run_of` the run of each entry: one batch of
+    runs x robots simulates the protocol's runs at once, on all cores, instead of one small batch after another."""
+    def take(x, m):
+        if isinstance(x, dict):
+            return {k: take(v, m) for k, v in x.items()}
+        return x[m] if isinstance(x, np.ndarray) and x.shape[:1] == m.shape else x
+    return [take(out, run_of == r) for r in range(runs)]
+
+
+def flat_means(out: dict, robots=slice(None)) -> dict:
+    """run_flat's per-robot results as the flat-ground row: the mean over `robots` (all by default)."""
+    return {k: float(np.mean(v[robots])) for k, v in out.items()}
 
 
 def probe_plan(dt: float) -> tuple:
@@ -355,7 +393,7 @@ def probe_plan(dt: float) -> tuple:
 
 
 def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
-              randomize=False, overrides=(), progress=None) -> dict:
+              randomize=False, overrides=(), progress=None, runs: int = 1) -> dict:
     """Latents of both encoders on the same steps, on lanes with risers 0-0.20 m and friction
     from the checkpoint's training range. Samples: every k-th step, robots on the flight
     (from window_before_first_riser_m before the first riser to the top landing), not done."""
@@ -363,7 +401,7 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
     pp, v = PROTOCOL["probe"], PROTOCOL["command_vx_m_s"]
     dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
     lanes, start_x, steps = probe_plan(dt)
-    per_lane = max(1, int(round(num_agents / len(lanes))))
+    per_lane = max(1, int(round(num_agents / len(lanes)))) * runs     # `runs` blocks of num_agents robots
     c = scene_env_cfg(cfg_env, lanes, v, steps * dt + 1.0, cfg_env["randomization"]["friction"], noise, randomize,
                       overrides, start_x=start_x)
     n = len(lanes) * per_lane
@@ -374,7 +412,7 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
     for t in range(steps):
         obs, _, done, _ = env.step(act(obs))
         if progress is not None:
-            progress.step()
+            progress.step(env.num_envs)
         if t % pp["sample_every_steps"]:
             continue
         x = env.base_pos[:, 0]
@@ -398,6 +436,7 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
         if (agent.teacher_encoder if k == "teacher" else agent.student_encoder) is None:
             res[k] = None
     res["num_robots"] = n
+    res["run"] = (res["agent"] // len(lanes)) % runs                    # a robot's block, as in split_runs
     return res
 
 
@@ -510,7 +549,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     cfg_env = cfg["env"]
     lanes = grid_lanes(risers, treads)
     dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
-    # the sections of one run and their planned policy steps (the bar's units)
+    # the sections and their planned policy steps (the bar's units); each simulates all runs at once
     sections = []
     if not probe_only:
         sections.append(("flat ground", int(math.ceil(PROTOCOL["flat"]["episode_s"] / dt))))
@@ -524,27 +563,30 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     kw = dict(noise=noise, randomize=randomize, overrides=overrides)
     # before any work: one robot on one lane fails here for a checkpoint this env cannot take, or a bad --set
     make_env(scene_env_cfg(cfg_env, lanes[:1], PROTOCOL["command_vx_m_s"], 1.0, **kw), 1, seed, ckpt)
-    bar = Progress(runs * sum(plan.values()), enabled=progress)
-    grid_runs, t5_runs, probe_runs, flat_runs = [], {k: [] for k in PROTOCOL["table5"]}, [], []
+    bar = Progress(sum(plan.values()), enabled=progress)
+    grid_runs, t5_runs, probe_runs, flat_runs = [], {}, [], []
     t_start = time.time()
+    # Every section simulates its `runs` x `agents` robots in one batch (robot i belongs to run (i // lanes) % runs);
+    # a Table V scene has a lane per run, so that each run meets its own draw of an irregular flight.
     try:
-        for r in range(runs):
-            s = seed + 1000 * r
-            tag = f"run {r + 1}/{runs}"
-            if not probe_only:
-                flat_runs.append(run_flat(agent, policy, ckpt, cfg_env, agents, s + 3, **kw,
-                                          progress=bar.section(f"{tag} flat ground", plan["flat ground"])))
-            if not (probe_only or flat_only):
-                grid_runs.append(run_stairs(agent, policy, ckpt, cfg_env, lanes, agents, PROTOCOL["command_vx_m_s"],
-                                            s, **kw, progress=bar.section(f"{tag} Table II", plan["Table II grid"])))
-                for name, sc in PROTOCOL["table5"].items():
-                    t5_runs[name].append(run_stairs(
-                        agent, policy, ckpt, cfg_env, [sc["lane"]], agents, sc["command_vx_m_s"], s + 1,
-                        friction=sc["friction"], **kw,
-                        progress=bar.section(f"{tag} Table V {name}", plan[f"Table V {name}"])))
-            if not flat_only:
-                probe_runs.append(run_probe(agent, policy, ckpt, cfg_env, agents, s + 2, **kw,
-                                            progress=bar.section(f"{tag} probe", plan["probe"])))
+        if not probe_only:
+            out = run_flat(agent, policy, ckpt, cfg_env, agents * runs, seed + 3, **kw,
+                           progress=bar.section("flat ground", plan["flat ground"], "flat"))
+            run_of = np.arange(agents * runs) % runs
+            flat_runs = [flat_means(out, run_of == r) for r in range(runs)]
+        if not (probe_only or flat_only):
+            out = run_stairs(agent, policy, ckpt, cfg_env, lanes, agents * runs, PROTOCOL["command_vx_m_s"], seed,
+                             **kw, progress=bar.section("Table II grid", plan["Table II grid"], "grid"))
+            grid_runs = split_runs(out, (np.arange(out["lane"].size) // len(lanes)) % runs, runs)
+            for name, sc in PROTOCOL["table5"].items():
+                out = run_stairs(agent, policy, ckpt, cfg_env, [sc["lane"]] * runs, agents, sc["command_vx_m_s"],
+                                 seed + 1, friction=sc["friction"], **kw,
+                                 progress=bar.section(f"Table V {name}", plan[f"Table V {name}"], name))
+                t5_runs[name] = split_runs(out, out["lane"], runs)
+        if not flat_only:
+            out = run_probe(agent, policy, ckpt, cfg_env, agents, seed + 2, **kw, runs=runs,
+                            progress=bar.section("probe", plan["probe"], "probe"))
+            probe_runs = [{**p, "num_robots": out["num_robots"] // runs} for p in split_runs(out, out["run"], runs)]
     finally:
         bar.close()
     log(f"evaluated {runs} run{'s' if runs != 1 else ''} in {time.time() - t_start:.0f} s")
@@ -582,10 +624,14 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
             run["lane"], [i for i, ln in enumerate(lanes) if ln["riser"] == rz])) for rz in risers}
         table5 = {}
         for name, sc in PROTOCOL["table5"].items():
-            table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["lane"].size, bool)),
+            table5[name] = {**stairs_cell(t5_runs[name], lambda run: np.ones(run["outcome"].size, bool)),
                             "lane": sc["lane"], "command_vx_m_s": sc["command_vx_m_s"], "friction": sc["friction"]}
         results.update({"success": {"grid": grid, "by_riser": by_riser}, "table5": table5})
     results["wall_time_s"] = round(time.time() - t_start, 1)
+    # the work: robot physics steps simulated per section (frozen robots cost none), against the wall time
+    results["timing"] = {k: {"wall_s": round(bar.wall_s[k], 1), "robot_physics_steps": n * cfg_env["sim"]["decimation"],
+                             "us_per_robot_physics_step": round(1e6 * bar.wall_s[k] / max(1, n * cfg_env["sim"]["decimation"]), 2)}
+                         for k, n in bar.robot_steps.items()}
     return results, probe_runs
 
 
@@ -730,6 +776,34 @@ def view(ckpt_path: str, policy=None, seed: int = 0, overrides=()) -> None:
 # ----------------------------------------------------------------------------------------------
 # Command line
 # ----------------------------------------------------------------------------------------------
+def bench_physics(path: str, steps: int = 100, log=print) -> dict:
+    """--bench: µs of wall time per robot physics step on the Table II grid's box lanes at 150 robots a lane, raw
+    Batch.step against the whole env.step with the policy: the physics limit of an evaluation is its robot
+    physics steps (results.json "timing") times the raw figure."""
+    cfg, agent, ckpt = load_agent(path)
+    c = scene_env_cfg(cfg["env"], grid_lanes(PROTOCOL["risers_m"], PROTOCOL["treads_m"]), PROTOCOL["command_vx_m_s"], 30.0)
+    env = make_env(c, 150 * len(PROTOCOL["risers_m"]) * len(PROTOCOL["treads_m"]), 0, ckpt)
+    act = make_actor(agent, choose_policy(agent, None))
+    obs = env.reset()
+    for _ in range(20):                      # off the spawn drop
+        obs, *_ = env.step(act(obs))
+    n = steps * env.decimation * env.num_envs
+    t = time.perf_counter()
+    for _ in range(steps * env.decimation):
+        env.batch.step()
+    raw = 1e6 * (time.perf_counter() - t) / n
+    obs = env.get_observations()
+    t = time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = env.step(act(obs))
+    full = 1e6 * (time.perf_counter() - t) / n
+    out = {"robots": env.num_envs, "raw_us_per_robot_physics_step": round(raw, 2),
+           "env_and_policy_us_per_robot_physics_step": round(full, 2)}
+    log(f"{env.num_envs} robots on the grid's box lanes: {raw:.1f} µs per robot physics step raw (Batch.step), "
+        f"{full:.1f} µs with env.step and the policy")
+    return out
+
+
 # names train.py gives every run's checkpoints: the default output folder names the run too
 GENERIC_CHECKPOINTS = ("last", "final")
 
@@ -867,6 +941,8 @@ def main(argv=None) -> int:
                    help="a reduced run in about a minute: 1 run x 16 robots, the 32 cm treads only, every trial as "
                         "long as the protocol's (its tables and figures say 'quick')")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--bench", action="store_true",
+                   help="only time the physics on the grid's box lanes (µs per robot physics step, raw and whole)")
     p.add_argument("--policy", choices=("student", "teacher"),
                    help="default: student (deployed, §IV-D); rma has only the teacher")
     p.add_argument("--seed", type=int, default=0)
@@ -948,6 +1024,9 @@ def main(argv=None) -> int:
         if not a.checkpoint:
             p.error("a checkpoint is required (or --compare CKPT ...)")
         actions = False
+        if a.bench:
+            bench_physics(a.checkpoint, log=log)
+            actions = True
         if a.reference_hop:
             reference_hop_report(a, log)
             actions = True

@@ -628,3 +628,36 @@ def test_upgrade_config_fills_legacy_values_and_names_other_gaps():
     del cfg["env"]["sim"]["dt"]
     with pytest.raises(C.ConfigError, match=r"env\.sim\.dt"):
         C.upgrade_config(cfg)
+
+
+def test_frozen_robots_cost_no_physics_and_the_others_step_as_before():
+    # evaluate.py freezes decided robots: they stand still, never end or reset; the active ones move exactly as
+    # in a step of every robot (each robot is its own simulation)
+    sets = ("env.terrain.mode=flat", "env.observation.noise.enabled=false", "env.randomization.enabled=false")
+    a, b = make_env(6, overrides=sets), make_env(6, overrides=sets)
+    a.reset(), b.reset()
+    start = b._qpos.copy()
+    active = np.array([True, False, True, False, True, False])
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        act = rng.uniform(-0.3, 0.3, (6, 8)).astype(np.float32)
+        _, _, done_a, _ = a.step(act)
+        _, _, done_b, _ = b.step(act, active=active)
+        assert not done_a.any() and not done_b[~active].any()
+    np.testing.assert_array_equal(b._qpos[active], a._qpos[active])
+    np.testing.assert_array_equal(b._qpos[~active], start[~active])          # frozen where they stood
+    assert (b.episode_step[~active] == 0).all() and (b.episode_step[active] == 10).all()
+
+
+def test_without_privileged_input_the_observations_are_the_same():
+    # the deployed student's evaluation skips s_t (no height scan): o_t and its history, with their noise, are
+    # the same draws
+    a, b = make_env(4, seed=3), E.WheelLeggedEnv(C.load_config(None)["env"], 4, seed=3, privileged=False)
+    oa, ob = a.reset(), b.reset()
+    assert "privileged" in oa and "privileged" not in ob
+    for _ in range(5):
+        act = np.zeros((4, 8), np.float32)
+        oa, _, _, ia = a.step(act)
+        ob, _, _, ib = b.step(act)
+    np.testing.assert_array_equal(oa["obs_history"], ob["obs_history"])
+    assert ia["final_privileged"] is not None and ib["final_privileged"] is None

@@ -278,7 +278,7 @@ def test_run_stairs_outcomes_on_the_real_env(trained_ckpt, monkeypatch):
     for action, cap, expected in ((0.0, 0.3, metrics.OUTCOME_STALLED), (0.0, 3.0, metrics.OUTCOME_FELL),
                                   (10.0, 3.0, metrics.OUTCOME_FELL)):
         monkeypatch.setattr(ev, "make_actor", lambda agent, policy, a=action: (
-            lambda obs: np.full((obs["obs"].shape[0], 8), a, np.float32)))
+            lambda obs, active=None: np.full((obs["obs"].shape[0], 8), a, np.float32)))
         out = ev.run_stairs(agent, "student", ckpt, cfg["env"], lanes, 2, 0.5, 0, max_time_s=cap)
         assert list(out["outcome"]) == [expected] * 2, (action, cap, out["outcome"])
         if expected == metrics.OUTCOME_STALLED:
@@ -291,7 +291,7 @@ def test_run_stairs_outcomes_on_the_real_env(trained_ckpt, monkeypatch):
     scene = ev.stairs_scene()
     monkeypatch.setattr(ev, "stairs_scene", lambda: {**scene, "start_x": scene["run_up"] - 0.1})
     monkeypatch.setattr(ev, "make_actor", lambda agent, policy: (
-        lambda obs: np.zeros((obs["obs"].shape[0], 8), np.float32)))
+        lambda obs, active=None: np.zeros((obs["obs"].shape[0], 8), np.float32)))
     out = ev.run_stairs(agent, "student", ckpt, cfg["env"], lanes, 2, 0.5, 0, max_time_s=0.3)
     for key in ("e_smooth", "e_acc", "e_engy"):
         assert np.isfinite(out["motion"][key]).all() and (out["motion"][key] > 0).all(), key
@@ -309,7 +309,7 @@ def test_run_flat_counts_falls_and_tracking(trained_ckpt):
             import torch
             return torch.zeros(obs.shape[0], 8)
 
-    res = ev.run_flat(Still(), "student", ckpt, cfg["env"], 6, seed=0)
+    res = ev.flat_means(ev.run_flat(Still(), "student", ckpt, cfg["env"], 6, seed=0))
     assert res["fell"] == pytest.approx(100.0)
     assert 0.0 < res["tracking_lin_vel"] < 1.0
 
@@ -488,7 +488,7 @@ def test_shipped_hop_students_keep_their_feet_on_flat_ground(name):
     # drive 20 s on flat ground without a fall (8 robots, noise off); while the flat map ended 9 m out, 6 of
     # dynawm-hop.pt's 8 robots drove off its edge and counted as falls
     agent, ckpt, env_cfg = shipped_one_thread(name)
-    out = ev.run_flat(agent, "student", ckpt, env_cfg, 8, 0)
+    out = ev.flat_means(ev.run_flat(agent, "student", ckpt, env_cfg, 8, 0))
     # and they drive: standing still under v_x 0.3-0.6 m/s tracks at exp(-8.3 v^2), 0.05-0.47 of max. dynawm-hop.pt's
     # 0.748 here on an AMD EPYC host was above 0.75 on an Intel one (MuJoCo's floating point differs between CPUs)
     assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.7
