@@ -1,14 +1,15 @@
-"""Evaluation of DynaWM checkpoints: the paper's protocol run in the simulator, policy export, video, and the CLI.
+"""Evaluation of DynaWM checkpoints: the paper's protocol run in the simulator, policy export, and the CLI.
 
-The metrics are metrics.py's; the protocol's constants, results.json, the tables and the figures report.py's (imports
-run evaluate -> report -> metrics). Importing this module stays cheap: torch, mujoco, env.py and matplotlib are
-imported only inside the functions that need them.
+The metrics are metrics.py's; the protocol's constants, the aggregation into cells, results.json, the tables and the
+figures report.py's; --video and --view video.py's; --reference-hop hop_check.py's (imports run evaluate -> video,
+hop_check -> report -> metrics; video and hop_check take this module's scene helpers inside their functions).
+Importing this module stays cheap: torch, mujoco, env.py and matplotlib are imported only inside the functions that
+need them.
 """
 from __future__ import annotations
 
 import argparse
 import copy
-import itertools
 import json
 import math
 import os
@@ -18,12 +19,12 @@ import time
 
 import numpy as np
 
+import hop_check
+import video
 from config import ConfigError, check_output_dir
-from metrics import (OUTCOME_FELL, OUTCOME_LEFT_LANE, OUTCOME_NAMES, OUTCOME_STALLED, OUTCOME_SUCCESS,
-                     MotionAccumulator, SuccessDetector, cca, effective_rank, linear_probe_r2, mean_std,
-                     pc_correlation, singular_values)
-from report import (PROTOCOL, RESULTS_FORMAT, EvalError, _lane, check_same_robot, load_paper_results,
-                    write_compare, write_json, write_outputs)
+from metrics import MotionAccumulator, SuccessDetector, mean_std
+from report import (PROTOCOL, RESULTS_FORMAT, EvalError, _lane, aggregate_representation, check_same_robot,
+                    load_paper_results, representation_metrics, stairs_cell, write_compare, write_outputs)
 
 
 # --quick: fewer robots and cells, each trial as long as the protocol's (a climber has the time to climb)
@@ -283,57 +284,6 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
 
-def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per_lane: int, seed: int,
-                      noise=False, overrides=(), tread=0.32, num_steps=6, command_vx=0.4, episode_s=14.0,
-                      mixes=(1.0,)) -> dict:
-    """Play the config's reference hop over the teacher on box stairs, one lane per riser: the teacher drives
-    (wheels, abad) and the hips and knees follow env.hop_ref_actions near each riser. A check that the
-    stairs_hop_ref aid rewards a motion that climbs at all; not a policy. With mixes other than 1 the robots
-    execute the training's action mix (1 - β_mix)·a + β_mix·a_ref there instead (dynawm.DynaWM.collect), one
-    group of agents_per_lane robots per (β_mix, riser): how much of the reference the policy still needs.
-    Per robot, over its first episode: lane, β_mix, the highest tread reached with both wheels on it
-    (0..num_steps), whether it fell (before its base came within 0.5 m of the top landing's end, where its
-    trial ends), and on the step before the fall its projected gravity along the base x
-    (> 0: pitched nose-down) and its speed up the stairs (world x, m/s, an exponential mean over the last
-    ~0.5 s, so that the tip itself weighs little)."""
-    lanes = [_lane(tread, h, num_steps) for h in risers]
-    c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides)
-    n = len(lanes) * len(mixes) * agents_per_lane
-    env = make_env(c, n, seed, ckpt)
-    act = make_actor(agent, choose_policy(agent, "teacher"))
-    rw = env.cfg["rewards"]
-    lane = env.terrain_type.copy()                       # robots alternate lanes (i % lanes), then mixes
-    mix = np.asarray(mixes, dtype=float)[(np.arange(n) // len(lanes)) % len(mixes)]
-    riser = np.asarray(risers, dtype=float)[lane]
-    first_riser = np.broadcast_to(env.stairs_start_x, (n,))
-    reached, fell, alive = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool)
-    fall_gx, fall_vx, vx = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
-    obs = env.reset()
-    for _ in range(int(episode_s / env.dt) - 1):
-        ref = env.hop_ref_actions()                      # NaN outside the zones: the teacher's action stays
-        a = act(obs)
-        a = np.where(np.isnan(ref), a, (1.0 - mix[:, None]) * a + mix[:, None] * ref).astype(np.float32)
-        vx += (env.dt / 0.5) * (env.last_base_vel_w[:, 0] - vx)   # world velocity of the latest step
-        gx = env.projected_gravity[:, 0].copy()          # taken before the step: a fallen robot is reset in it
-        obs, _, done, info = env.step(a)
-        falls = alive & done & ~info["time_outs"]
-        fall_gx, fall_vx = np.where(falls, gx, fall_gx), np.where(falls, vx, fall_vx)
-        fell |= falls
-        alive &= ~done
-        # past the top landing's end the trial is over: a robot driving on would drop off its edge (at 1.5-2.7x
-        # the command, hopping robots got there within the 14 s), and that drop is not a fall on the stairs
-        alive &= env.base_pos[:, 0] < env.stairs_end_x - 0.5
-        # a tread k is reached when both wheels' bottoms stand at k risers (+-2 cm) past its riser
-        h = env.wheel_pos_w[:, :, 2] - env.wheel_radius
-        k = np.clip(np.round(h / riser[:, None]).min(1), 0, num_steps).astype(np.int64)
-        past = env.wheel_pos_w[:, :, 0].min(1) > first_riser + (k - 1) * tread
-        level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
-        reached = np.where(alive & past & level, np.maximum(reached, k), reached)
-    return {"lane": lane, "mix": mix, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx,
-            "fall_vx": fall_vx, "num_steps": num_steps, "tread": tread, "command_vx": command_vx,
-            "zones": list(rw["hop_ref_zones"]), "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
-
-
 def run_flat(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, seed: int, noise=False,
              randomize=False, overrides=(), progress=None) -> dict:
     """Flat-ground command tracking: each robot's first episode under the training command ranges.
@@ -438,84 +388,6 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
     res["num_robots"] = n
     res["run"] = (res["agent"] // len(lanes)) % runs                    # a robot's block, as in split_runs
     return res
-
-
-def representation_metrics(samples: dict) -> dict:
-    """Table I metrics of one run's probe samples; None where there are too few samples."""
-    pp = PROTOCOL["probe"]
-    robots = len(np.unique(samples["agent"]))
-    out = {"num_samples": int(len(samples["height"])), "num_robots": int(robots)}
-    enough = out["num_samples"] >= 10 and robots >= 2
-    # a fitted map (ridge probe, CCA) on few robots reads their noise: CCA was 1.00 on 11 (README "Evaluation")
-    fit = enough and robots >= pp["min_robots_fit"]
-    for enc in ("teacher", "student"):
-        z = samples.get(enc)
-        if z is None:
-            continue
-        m = {}
-        for target in ("height", "friction"):
-            y = samples[target]
-            m[target] = {
-                "pc_corr": pc_correlation(z, y) if enough else None,
-                "linear_probe": (linear_probe_r2(z, y, groups=samples["agent"], train_frac=pp["train_frac"],
-                                                 alpha=pp["ridge_alpha"]) if fit else None)}
-        m["effective_rank"] = effective_rank(z) if enough else None
-        m["singular_values"] = singular_values(z).tolist() if enough else None
-        out[enc] = m
-    if samples.get("teacher") is not None and samples.get("student") is not None:
-        rho = cca(samples["student"], samples["teacher"]) if fit else None
-        out["cca"] = {"first": float(rho[0]) if fit else None, "mean": float(rho.mean()) if fit else None,
-                      "all": rho.tolist() if fit else None}
-    return out
-
-
-def _nan(x):
-    return np.nan if x is None else x
-
-
-def aggregate_representation(per_run: list) -> dict:
-    """Mean +- std over runs of every Table I number."""
-    first = per_run[0]
-    out = {"num_samples_per_run": [r["num_samples"] for r in per_run],
-           "num_robots_per_run": [r["num_robots"] for r in per_run]}
-    for enc in ("teacher", "student"):
-        if enc not in first:
-            continue
-        e = {t: {k: mean_std([_nan(r[enc][t][k]) for r in per_run]) for k in ("pc_corr", "linear_probe")}
-             for t in ("height", "friction")}
-        e["effective_rank"] = mean_std([_nan(r[enc]["effective_rank"]) for r in per_run])
-        spectra = [r[enc]["singular_values"] for r in per_run if r[enc]["singular_values"] is not None]
-        e["singular_values_mean"] = np.mean(spectra, axis=0).tolist() if spectra else None
-        out[enc] = e
-    if "cca" in first:
-        out["cca"] = {k: mean_std([_nan(r["cca"][k]) for r in per_run]) for k in ("first", "mean")}
-    return out
-
-
-def _rate(outcomes: np.ndarray, code: int) -> float:
-    return 100.0 * float(np.mean(outcomes == code)) if outcomes.size else np.nan
-
-
-def _nanmean(x) -> float:
-    x = np.asarray(x, dtype=np.float64)
-    return float(np.nanmean(x)) if np.isfinite(x).any() else np.nan
-
-
-def stairs_cell(runs: list, select) -> dict:
-    """Success/failure rates (%) and motion metrics, mean +- std over runs, of the robots that
-    `select(run) -> mask` picks in each run."""
-    cell = {}
-    for code in (OUTCOME_SUCCESS, OUTCOME_FELL, OUTCOME_STALLED, OUTCOME_LEFT_LANE):
-        vals = [_rate(r["outcome"][select(r)], code) for r in runs]
-        cell[OUTCOME_NAMES[code]] = mean_std(vals)
-        if code == OUTCOME_SUCCESS:
-            cell["success_per_run"] = vals
-    for k in ("e_smooth", "e_acc", "e_engy"):
-        cell[k] = mean_std([_nanmean(r["motion"][k][select(r)]) for r in runs])
-    cell["time_to_goal_s"] = mean_std([_nanmean(np.where(r["outcome"] == OUTCOME_SUCCESS, r["time_s"], np.nan)
-                                                [select(r)]) for r in runs])
-    cell["robots_per_run"] = int(select(runs[0]).sum())
-    return cell
 
 
 def grid_lanes(risers: list, treads: list) -> list:
@@ -652,128 +524,6 @@ def export_checkpoint(path: str, out_dir: str, log=print) -> list:
 
 
 # ----------------------------------------------------------------------------------------------
-# Seeing it: offscreen video (mujoco.Renderer) and the interactive viewer
-# ----------------------------------------------------------------------------------------------
-VIDEO_LANES = [_lane(0.32, 0.16, 10), _lane(0.26, 0.20, 10), _lane(0.30, 0.20, 13)]
-_GL_HELP = ("no OpenGL backend for offscreen rendering (MUJOCO_GL={gl}: {err}). Install Mesa's EGL "
-            "(Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri) and run with MUJOCO_GL=egl, or OSMesa "
-            "(apt-get install libosmesa6) with MUJOCO_GL=osmesa")
-
-
-def _write_frames(path: str, frames: list, fps: float, log=print) -> str:
-    """mp4 through the ffmpeg binary when there is one, else an animated GIF beside `path`."""
-    import shutil
-    import subprocess
-    from PIL import Image
-    ffmpeg = shutil.which("ffmpeg")
-    if path.lower().endswith(".mp4") and ffmpeg:
-        h, w, _ = frames[0].shape
-        cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-               "-r", str(fps), "-i", "-", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", path]
-        subprocess.run(cmd, input=b"".join(f.tobytes() for f in frames), check=True)
-        return path
-    gif = os.path.splitext(path)[0] + ".gif"
-    if path.lower().endswith(".mp4"):
-        log(f"ffmpeg not found: writing {gif} instead of an mp4 (install ffmpeg, e.g. apt-get install ffmpeg, "
-            "for mp4)")
-    images = [Image.fromarray(f).quantize(colors=128) for f in frames]
-    images[0].save(gif, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
-    return gif
-
-
-def _render_model(env):
-    """A model for drawing only: a copy of the simulated one (the stairs lanes are boxes on a plane,
-    cheap to draw even with software GL), with a brighter headlight."""
-    import copy
-    m = copy.deepcopy(env.model)
-    m.vis.headlight.ambient[:] = 0.35
-    m.vis.headlight.diffuse[:] = 0.6
-    return m
-
-
-def render_video(path: str, ckpt_path: str, policy=None, seed: int = 0, max_time_s: float = 30.0,
-                 width: int = 400, height: int = 300, overrides=(), log=print) -> str:
-    """Render one robot on each of VIDEO_LANES side by side, offscreen; returns the file written."""
-    os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
-    try:
-        import mujoco  # imports the MUJOCO_GL backend: a missing GL library fails here
-    except (ImportError, AttributeError, OSError, RuntimeError) as e:
-        raise EvalError(_GL_HELP.format(gl=os.environ.get("MUJOCO_GL"), err=f"{type(e).__name__}: {e}")) from None
-    cfg, agent, ckpt = load_agent(ckpt_path)
-    policy = choose_policy(agent, policy)
-    frames, renderers, datas, cams = [], [], [], []
-    fps_every = 4  # 12.5 frames/s at the 50 Hz policy: software GL renders ~0.1 s a frame
-
-    def on_step(env):
-        if not renderers:
-            model = _render_model(env)
-            try:
-                renderers.append(mujoco.Renderer(model, height, width))
-            except Exception as e:  # noqa: BLE001 - every GL failure means the same to the user
-                raise EvalError(_GL_HELP.format(gl=os.environ.get("MUJOCO_GL"), err=str(e).splitlines()[0])) \
-                    from None
-            for i in range(env.num_envs):
-                datas.append(mujoco.MjData(model))
-                cam = mujoco.MjvCamera()
-                cam.distance, cam.azimuth, cam.elevation = 3.0, 60.0, -15.0  # from the side, ahead
-                cams.append(cam)
-        on_step.count = getattr(on_step, "count", 0) + 1
-        if on_step.count % fps_every:
-            return
-        model = renderers[0].model
-        row = []
-        for i, (d, cam) in enumerate(zip(datas, cams)):
-            state = env.batch.get_data(i)
-            d.qpos[:], d.qvel[:] = state.qpos, state.qvel
-            mujoco.mj_kinematics(model, d)
-            cam.lookat[:] = d.qpos[:3]
-            renderers[0].update_scene(d, camera=cam)
-            row.append(renderers[0].render())
-        frames.append(np.concatenate(row, axis=1))
-
-    run_stairs(agent, policy, ckpt, cfg["env"], VIDEO_LANES, 1, PROTOCOL["command_vx_m_s"], seed,
-               overrides=overrides, max_time_s=max_time_s, on_step=on_step)
-    if not frames:
-        raise EvalError("no frames rendered: every robot's episode ended in its first step")
-    dt = cfg["env"]["sim"]["dt"] * cfg["env"]["sim"]["decimation"]
-    out = _write_frames(path, frames, 1.0 / (fps_every * dt), log)
-    log(f"wrote {out}: {len(frames)} frames, lanes " + ", ".join(
-        f"{100 * ln['tread']:.0f}x{100 * ln['riser']:.0f} cm x{ln['num_steps']}" for ln in VIDEO_LANES))
-    return out
-
-
-def view(ckpt_path: str, policy=None, seed: int = 0, overrides=()) -> None:
-    """Interactive mujoco.viewer on one robot climbing the 32 x 16 cm lane, in real time, episode
-    after episode until the window is closed."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        # checked here because GLFW's failure inside the viewer exits the process
-        raise EvalError("--view needs a display (DISPLAY is not set); use --video FILE.mp4 to render offscreen")
-    import mujoco
-    import mujoco.viewer
-    cfg, agent, ckpt = load_agent(ckpt_path)
-    policy = choose_policy(agent, policy)
-    c = scene_env_cfg(cfg["env"], [VIDEO_LANES[0]], PROTOCOL["command_vx_m_s"], 60.0, overrides=overrides)
-    env = make_env(c, 1, seed, ckpt)
-    act = make_actor(agent, policy)
-    obs = env.reset()
-    d = mujoco.MjData(env.model)
-    env.batch.get_data(0, d)
-    mujoco.mj_forward(env.model, d)
-    try:
-        handle = mujoco.viewer.launch_passive(env.model, d)
-    except Exception as e:  # noqa: BLE001 - no display, no GLFW: one message
-        raise EvalError(f"--view needs a display and GLFW ({type(e).__name__}: {e}); use --video offscreen") from None
-    with handle as viewer:
-        while viewer.is_running():
-            t0 = time.time()
-            obs, _, _, _ = env.step(act(obs))
-            env.batch.get_data(0, d)
-            mujoco.mj_forward(env.model, d)
-            viewer.sync()
-            time.sleep(max(0.0, env.dt - (time.time() - t0)))
-
-
-# ----------------------------------------------------------------------------------------------
 # Command line
 # ----------------------------------------------------------------------------------------------
 def bench_physics(path: str, steps: int = 100, log=print) -> dict:
@@ -867,44 +617,6 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
     return res
 
 
-def reference_hop_report(a, log) -> dict:
-    """--reference-hop: run_reference_hop for the checkpoint, a table on stdout, reference_hop.json in --out."""
-    cfg, agent, ckpt = load_agent(a.checkpoint)
-    risers = a.risers or [0.12]
-    agents = a.agents_given or 16
-    res = run_reference_hop(agent, ckpt, cfg["env"], risers, agents, a.seed, noise=a.noise, overrides=a.set,
-                            mixes=a.hop_mix)
-    rows = []
-    for beta, (i, h) in itertools.product(a.hop_mix, enumerate(risers)):
-        sel = (res["lane"] == i) & (res["mix"] == beta)
-        t = res["treads"][sel]
-        f = sel & res["fell"]
-        rows.append({"hop_mix": beta, "riser_m": h, "robots": int(sel.sum()), "mean_treads": float(t.mean()),
-                     "reached_first": float(np.mean(t >= 1)), "reached_top": float(np.mean(t == res["num_steps"])),
-                     "fell": float(np.mean(res["fell"][sel])),
-                     # of the robots that fell: nose-down (projected gravity x > 0.5) and speed, before the fall
-                     "fell_nose_down": float(np.mean(res["fall_gx"][f] > 0.5)) if f.any() else None,
-                     "fall_vx_m_s": float(np.mean(res["fall_vx"][f])) if f.any() else None})
-    print(f"reference hop (zones {res['zones']} m, knee {res['knee']} rad, hip lean {res['lean']} rad) over the "
-          f"teacher of {a.checkpoint}; {res['tread']} m treads, {res['num_steps']} steps, v_x {res['command_vx']} m/s, "
-          f"noise {'on' if a.noise else 'off'}")
-    print("| β_mix | riser (m) | robots | treads reached (mean) | reached the first | reached the top | fell | "
-          "of those, nose-down | their speed (m/s) |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        down = "–" if r["fell_nose_down"] is None else f"{100 * r['fell_nose_down']:.0f} %"
-        vx = "–" if r["fall_vx_m_s"] is None else f"{r['fall_vx_m_s']:.2f}"
-        print(f"| {r['hop_mix']:g} | {r['riser_m']:.2f} | {r['robots']} | {r['mean_treads']:.2f} | "
-              f"{100 * r['reached_first']:.0f} % | {100 * r['reached_top']:.0f} % | {100 * r['fell']:.0f} % | "
-              f"{down} | {vx} |")
-    out = a.out or _default_out(a.checkpoint)
-    os.makedirs(out, exist_ok=True)
-    write_json(os.path.join(out, "reference_hop.json"), {"rows": rows, "zones": res["zones"], "knee": res["knee"],
-                                                         "lean": res["lean"], "noise": bool(a.noise)})
-    log(f"wrote {out}/reference_hop.json")
-    return {"rows": rows}
-
-
 def _riser_list(text: str) -> list:
     """argparse type of --risers: comma-separated positive heights in metres."""
     try:
@@ -914,17 +626,6 @@ def _riser_list(text: str) -> list:
     if not risers or min(risers) <= 0 or max(risers) > 0.4:
         raise argparse.ArgumentTypeError(f"--risers: heights must lie in (0, 0.4] m, got '{text}'")
     return risers
-
-
-def _mix_list(text: str) -> list:
-    """argparse type of --hop-mix: comma-separated, distinct action mix weights in [0, 1]."""
-    try:
-        mixes = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--hop-mix takes comma-separated weights, e.g. 0,0.5,1, got '{text}'")
-    if min(mixes) < 0 or max(mixes) > 1 or len(set(mixes)) < len(mixes):
-        raise argparse.ArgumentTypeError(f"--hop-mix: distinct weights in [0, 1], got '{text}'")
-    return mixes
 
 
 def main(argv=None) -> int:
@@ -953,7 +654,9 @@ def main(argv=None) -> int:
     p.add_argument("--flat-only", action="store_true",
                    help="only the flat-ground tracking test (v_x and omega_z tracking of max, falls); the same "
                         "numbers as the full evaluation's flat-ground section")
-    p.add_argument("--noise", action="store_true", help="observation noise on (default off)")
+    p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
+                   help="the training's observation noise (default on: without noise or --randomize every robot of a "
+                        "lane is the same trajectory, and 150 robots are one sample); --no-noise turns it off")
     p.add_argument("--randomize", action="store_true", help="domain randomization on (default off)")
     p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
                    help="override the evaluation env config, e.g. --set env.sim.nthread=2")
@@ -966,7 +669,7 @@ def main(argv=None) -> int:
     p.add_argument("--reference-hop", action="store_true",
                    help="only play the config's reference hop (env.rewards.hop_ref_*) over the teacher on box "
                         "stairs (--risers, default 0.12; 32 cm treads, 6 steps) and report the treads reached")
-    p.add_argument("--hop-mix", type=_mix_list, metavar="B[,B...]",
+    p.add_argument("--hop-mix", type=hop_check.mix_list, metavar="B[,B...]",
                    help="with --reference-hop: the action mix weights β_mix in [0, 1] to play, one group of robots "
                         "each (1 = the reference alone in its zones, the default; 0 = the teacher alone)")
     a = p.parse_args(argv)
@@ -1028,16 +731,16 @@ def main(argv=None) -> int:
             bench_physics(a.checkpoint, log=log)
             actions = True
         if a.reference_hop:
-            reference_hop_report(a, log)
+            hop_check.reference_hop_report(a, log)
             actions = True
         if a.export:
             export_checkpoint(a.checkpoint, a.export, log)
             actions = True
         if a.video:
-            render_video(a.video, a.checkpoint, a.policy, a.seed, overrides=a.set, log=log)
+            video.render_video(a.video, a.checkpoint, a.policy, a.seed, overrides=a.set, log=log)
             actions = True
         if a.view:
-            view(a.checkpoint, a.policy, a.seed, a.set)
+            video.view(a.checkpoint, a.policy, a.seed, a.set)
             actions = True
         if not actions:
             out = a.out or _default_out(a.checkpoint)

@@ -42,8 +42,17 @@ BASE_COLUMNS = ["iteration", "stage", "total_steps", "wall_s", "collect_s", "upd
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description="Train DynaWM (Algorithm 1) or a §IV-B baseline.",
-                                epilog="Example: python train.py --wm res --mt on --iterations 200")
+    try:                                    # the schedules' stages, for --help
+        cfg = load_config(None)
+        plans = "; ".join(f"{name}{' (default)' if name == cfg['runner']['schedule'] else ''}: "
+                          + ", ".join(f"{st['name']} to {st['until']}" for st in stages)
+                          for name, stages in cfg["schedules"].items())
+    except (ConfigError, KeyError, TypeError):
+        plans = "see config.yaml"
+    p = argparse.ArgumentParser(description="Train DynaWM (Algorithm 1) or a §IV-B baseline through a schedule of "
+                                            "config.yaml.",
+                                epilog=f"Schedules, iterations: {plans}. Wall times on 2 cores: README.md, \"Train\". "
+                                       "Example: python train.py --wm res --mt on")
     p.add_argument("--config", default="config.yaml", help="YAML config (default: config.yaml)")
     p.add_argument("--schedule", help="stage list from schedules in config.yaml: stairs (default), paper, flat")
     p.add_argument("--profile", help="named override list from runner.profiles in config.yaml, e.g. paper")

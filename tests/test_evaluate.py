@@ -16,6 +16,7 @@ import config as C  # noqa: E402
 import env as E  # noqa: E402
 import evaluate as ev  # noqa: E402
 import export  # noqa: E402
+import hop_check  # noqa: E402
 import metrics  # noqa: E402
 import report  # noqa: E402
 
@@ -448,7 +449,8 @@ def test_reference_hop_ends_a_trial_at_the_landing_s_end_not_in_a_fall():
     # the shipped hop teacher alone climbs 8 cm and drives on; with a 0.5 m top landing (end at x = 2 + 6 * 0.32
     # + 0.5 = 4.42 m) it reaches the end within the 14 s, and the 48 cm drop off the edge used to count as a fall
     agent, ckpt, c = shipped_one_thread("dynawm-hop.pt")
-    res = ev.run_reference_hop(agent, ckpt, c, [0.08], 2, 0, overrides=["env.terrain.stairs.landing=0.5"], mixes=(0.0,))
+    res = hop_check.run_reference_hop(agent, ckpt, c, [0.08], 2, 0, overrides=["env.terrain.stairs.landing=0.5"],
+                                      mixes=(0.0,))
     assert list(res["treads"]) == [6, 6] and not res["fell"].any()
 
 
@@ -492,3 +494,15 @@ def test_shipped_hop_students_keep_their_feet_on_flat_ground(name):
     # and they drive: standing still under v_x 0.3-0.6 m/s tracks at exp(-8.3 v^2), 0.05-0.47 of max. dynawm-hop.pt's
     # 0.748 here on an AMD EPYC host was above 0.75 on an Intel one (MuJoCo's floating point differs between CPUs)
     assert out["fell"] == 0.0 and out["tracking_lin_vel"] > 0.7
+
+
+def test_quick_of_the_shipped_climber_shows_it_climbing(tmp_path):
+    # --quick runs every trial as long as the protocol does: the climber climbs a 12 cm flight (an older --quick
+    # capped every trial at 4 s and reported 0 % for it), and the tables say the run was quick
+    r = _run(["evaluate.py", os.path.join(ROOT, "checkpoints", "dynawm-hop.pt"), "--quick", "--risers", "0.12",
+              "--no-progress", "--out", str(tmp_path)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "results.json").read_text())
+    cell = next(c for c in res["success"]["grid"] if c["tread"] == 0.32 and c["riser"] == 0.12)
+    assert cell["success"]["mean"] > 0 and cell["robots_per_run"] == 16
+    assert "quick (n = 16 robots per cell, 1 run)" in (tmp_path / "tables.md").read_text()
