@@ -1,4 +1,4 @@
-"""Protocol constants and outputs of the evaluation: results.json, tables.md (Tables I, II, V beside the paper) and figures."""
+"""Protocol constants, per-run cells (aggregation), and outputs: results.json, tables.md (Tables I, II, V), figures."""
 from __future__ import annotations
 
 import json
@@ -6,7 +6,8 @@ import os
 
 import numpy as np
 
-from metrics import pc_correlation, pca
+from metrics import (OUTCOME_FELL, OUTCOME_LEFT_LANE, OUTCOME_NAMES, OUTCOME_STALLED, OUTCOME_SUCCESS, cca,
+                     effective_rank, linear_probe_r2, mean_std, pc_correlation, pca, singular_values)
 
 
 # ==============================================================================================
@@ -60,6 +61,87 @@ def load_paper_results() -> dict:
 def grid_risers(results: dict) -> list:
     """The risers (m) of a result's Table II grid (older results.json: the paper's)."""
     return results["protocol"].get("risers_m", PROTOCOL["risers_m"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Aggregation: one run's outcomes and probe samples -> the tables' cells (mean +- std over runs)
+# ----------------------------------------------------------------------------------------------
+def representation_metrics(samples: dict) -> dict:
+    """Table I metrics of one run's probe samples; None where there are too few samples."""
+    pp = PROTOCOL["probe"]
+    robots = len(np.unique(samples["agent"]))
+    out = {"num_samples": int(len(samples["height"])), "num_robots": int(robots)}
+    enough = out["num_samples"] >= 10 and robots >= 2
+    # a fitted map (ridge probe, CCA) on few robots reads their noise: CCA was 1.00 on 11 (README "Evaluation")
+    fit = enough and robots >= pp["min_robots_fit"]
+    for enc in ("teacher", "student"):
+        z = samples.get(enc)
+        if z is None:
+            continue
+        m = {}
+        for target in ("height", "friction"):
+            y = samples[target]
+            m[target] = {
+                "pc_corr": pc_correlation(z, y) if enough else None,
+                "linear_probe": (linear_probe_r2(z, y, groups=samples["agent"], train_frac=pp["train_frac"],
+                                                 alpha=pp["ridge_alpha"]) if fit else None)}
+        m["effective_rank"] = effective_rank(z) if enough else None
+        m["singular_values"] = singular_values(z).tolist() if enough else None
+        out[enc] = m
+    if samples.get("teacher") is not None and samples.get("student") is not None:
+        rho = cca(samples["student"], samples["teacher"]) if fit else None
+        out["cca"] = {"first": float(rho[0]) if fit else None, "mean": float(rho.mean()) if fit else None,
+                      "all": rho.tolist() if fit else None}
+    return out
+
+
+def _nan(x):
+    return np.nan if x is None else x
+
+
+def aggregate_representation(per_run: list) -> dict:
+    """Mean +- std over runs of every Table I number."""
+    first = per_run[0]
+    out = {"num_samples_per_run": [r["num_samples"] for r in per_run],
+           "num_robots_per_run": [r["num_robots"] for r in per_run]}
+    for enc in ("teacher", "student"):
+        if enc not in first:
+            continue
+        e = {t: {k: mean_std([_nan(r[enc][t][k]) for r in per_run]) for k in ("pc_corr", "linear_probe")}
+             for t in ("height", "friction")}
+        e["effective_rank"] = mean_std([_nan(r[enc]["effective_rank"]) for r in per_run])
+        spectra = [r[enc]["singular_values"] for r in per_run if r[enc]["singular_values"] is not None]
+        e["singular_values_mean"] = np.mean(spectra, axis=0).tolist() if spectra else None
+        out[enc] = e
+    if "cca" in first:
+        out["cca"] = {k: mean_std([_nan(r["cca"][k]) for r in per_run]) for k in ("first", "mean")}
+    return out
+
+
+def _rate(outcomes: np.ndarray, code: int) -> float:
+    return 100.0 * float(np.mean(outcomes == code)) if outcomes.size else np.nan
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.nanmean(x)) if np.isfinite(x).any() else np.nan
+
+
+def stairs_cell(runs: list, select) -> dict:
+    """Success/failure rates (%) and motion metrics, mean +- std over runs, of the robots that
+    `select(run) -> mask` picks in each run."""
+    cell = {}
+    for code in (OUTCOME_SUCCESS, OUTCOME_FELL, OUTCOME_STALLED, OUTCOME_LEFT_LANE):
+        vals = [_rate(r["outcome"][select(r)], code) for r in runs]
+        cell[OUTCOME_NAMES[code]] = mean_std(vals)
+        if code == OUTCOME_SUCCESS:
+            cell["success_per_run"] = vals
+    for k in ("e_smooth", "e_acc", "e_engy"):
+        cell[k] = mean_std([_nanmean(r["motion"][k][select(r)]) for r in runs])
+    cell["time_to_goal_s"] = mean_std([_nanmean(np.where(r["outcome"] == OUTCOME_SUCCESS, r["time_s"], np.nan)
+                                                [select(r)]) for r in runs])
+    cell["robots_per_run"] = int(select(runs[0]).sum())
+    return cell
 
 
 # ----------------------------------------------------------------------------------------------
