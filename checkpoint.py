@@ -1,4 +1,4 @@
-"""Checkpoint files of train.py (README.md "Training"): write, read, check against an env, rebuild the Agent; --slim."""
+"""Checkpoint files of train.py (docs/reference.md): write, read, check against an env, rebuild the Agent; --slim."""
 import copy
 import hashlib
 import os

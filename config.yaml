@@ -7,7 +7,7 @@ env:
     dt: 0.005                 # s, physics step: 200 Hz (paper §IV)
     decimation: 4             # physics steps per policy step: 50 Hz policy (paper §IV)
     nthread: 0                # mujoco.batch threads; 0 = all cores
-    wheel_shape: sphere       # sphere | cylinder: wheel collision shape; sphere is 1.3x faster on a height field (README)
+    wheel_shape: sphere       # sphere | cylinder: wheel collision shape; sphere is 1.3x faster on a height field (docs/benchmarks.md)
   episode_length_s: 20.0      # s
   control:
     default_joint_pos: [0.0, -0.5, 1.0, 0.0, 0.0, -0.5, 1.0, 0.0]   # rad, order abad hip knee wheel (L, R)
@@ -24,7 +24,7 @@ env:
     lin_vel_x: [-0.6, 0.8]    # m/s (Table IV v_xy; v_y is fixed at 0: a wheeled biped cannot strafe)
     ang_vel_z: [-0.3, 0.3]    # rad/s (Table IV); in heading mode the clip of the heading controller
     heading_command: true     # steer toward a sampled heading: ω_z = clip(heading_gain · heading error, ang_vel_z)
-                              # (legged_gym); false draws ω_z from ang_vel_z. README "Choices": curriculum
+                              # (legged_gym); false draws ω_z from ang_vel_z. docs/choices.md
     heading: [-3.14159, 3.14159]   # rad, world-frame target heading, drawn at every resample
     heading_gain: 0.5         # 1/s, ω_z command per rad of heading error (legged_gym)
   init:
@@ -33,7 +33,7 @@ env:
     height_margin: 0.03       # m, spawn this far above the terrain
   terrain:
     mode: curriculum          # curriculum (training grid) | flat | stairs (evaluation lanes)
-    horizontal_scale: 0.1     # m between height samples; a riser becomes a ramp this wide (legged_gym: 0.1). README "Choices"
+    horizontal_scale: 0.1     # m between height samples; a riser becomes a ramp this wide (legged_gym: 0.1). docs/choices.md
     tile_size: 8.0            # m, one tile per (level, type) (legged_gym)
     border: 5.0               # m of flat ground around the grid
     num_levels: 10            # rows of difficulty
@@ -41,10 +41,10 @@ env:
                               # stairs up and down); a type listed twice gets twice the robots: 2/7 climb stairs
     platform_size: 2.0        # m, flat spawn platform at each tile centre
     max_slope_deg: 30.0       # deg at the top level (§IV-A: slopes <= 30 deg)
-    step_height: [0.02, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m; README "Choices")
+    step_height: [0.02, 0.18] # m, riser at the lowest and the top level (§IV-A: <= 0.18 m; docs/choices.md)
     step_tread: 0.30          # m (a multiple of horizontal_scale keeps treads exact)
     stairs_geometry: heightfield   # stairs tiles collide with the height field: risers are ramps horizontal_scale
-                              # wide, which wheels roll up | boxes: vertical risers, as real stairs (README "Choices")
+                              # wide, which wheels roll up | boxes: vertical risers, as real stairs (docs/choices.md)
     max_discrete_height: 0.16 # m at the top level (§IV-A: <= 0.16 m)
     discrete_num_blocks: 40   # blocks per tile
     discrete_block_size: [0.4, 1.2]   # m, block side length range
@@ -100,7 +100,7 @@ env:
     air_time_min: 0.15        # s, stairs_air_time pays flight beyond this per touchdown
     air_time_max: 0.5         # s, ... and up to this
     clearance_max: 0.2        # m, stairs_clearance counts a lifted wheel's height up to this (top riser 0.18)
-    stepping_aids_where: stairs_up   # stairs_up (tiles; every lane in stairs mode) | everywhere (every tile: a stepping stage, README)
+    stepping_aids_where: stairs_up   # stairs_up (tiles; every lane in stairs mode) | everywhere (every tile: docs/experiments.md)
     hop_ref_zones: [0.2, 0.1, 0.04]   # m of riser_distance (wheel front to the riser ahead) where the reference hop's
                               # crouch, extension and tuck begin; the tuck lasts until the wheel's centre is over the riser
     hop_ref_knee: [1.6, 0.6, 2.2]     # rad, knee reference of the three zones (default pose 1.0)
@@ -121,19 +121,19 @@ env:
       joint_pos_bias: -1.2
       leg_pos_bias: -0.8
       hip_rate: 0.1
-      stairs_air_time: 0.0    # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
-      stairs_clearance: 0.0   # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
-      stairs_hop_ref: 0.0     # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (README "Choices")
+      stairs_air_time: 0.0    # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (docs/choices.md)
+      stairs_clearance: 0.0   # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (docs/choices.md)
+      stairs_hop_ref: 0.0     # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (docs/choices.md)
       stairs_climb: 0.0       # stepping aid on stairs-up tiles, not in Table III: 0 = the paper; per metre of new height
       stall: 0.0              # x dt = reward per stall termination (termination.stall_time_s); not in Table III
   termination:
     contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank
-                              # touches the nosing on every climb of a riser above ~12 cm (README "Choices")
+                              # touches the nosing on every climb of a riser above ~12 cm (docs/choices.md)
     contact_force: 1.0        # N
     max_tilt: 0.8             # |g_xy| of projected gravity (0.8 = 53 deg)
     max_qvel: 1000.0          # rad/s or m/s; above this the simulation counts as unstable
     stall_time_s: 0.0         # s; > 0 ends the episode of a robot told to drive whose base moved under
-                              # stall_distance in this long. Not in the paper (0 = off): stairs practice (README)
+                              # stall_distance in this long. Not in the paper (0 = off): stairs practice (docs/experiments.md)
     stall_distance: 0.2       # m
 
 algorithm:
@@ -150,7 +150,7 @@ algorithm:
   entropy_coef: 0.01          # entropy bonus on the PPO step (CTS)
   max_grad_norm: 1.0          # gradient-norm clip of every step
   num_epochs: 3               # Alg. 1 first inner loop: epochs of WM + PPO + value steps (CTS: 5; 3 keeps the
-                              # CPU update near the collection time, README.md "Benchmarks")
+                              # CPU update near the collection time, docs/benchmarks.md)
   num_minibatches: 4          # minibatches per epoch (each holds 1/M of the teacher and 1/M of the student rows)
   lr_ppo: 1.0e-3              # α_ppo (Alg. 1): PPO and value steps
   desired_kl: 0.01            # adaptive α_ppo on the minibatch KL (CTS/rsl_rl); null = fixed α_ppo
@@ -162,19 +162,19 @@ algorithm:
   lambda_mse: 1.0             # λ, weight of L_mse (eq. 9) in L_moment + λ·L_mse (paper gives no value)
   hop_bc_coef: 0.0            # not in the paper (0 = the paper): weight of L_hop_bc, the mean squared gap between the
                               # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
-                              # stairs-up rows, a step of its own optimizer after each PPO step (README "Choices ... (training)")
+                              # stairs-up rows, a step of its own optimizer after each PPO step (docs/choices.md)
   lr_hop_bc: 1.0e-4           # fixed rate of that step (not the KL schedule of α_ppo)
   hop_bc_anchor: 0.0          # not in the paper (0 = off): weight of L_hop_anchor in that step, which holds every action
                               # the reference does not set at the rollout's mean (dynawm.hop_anchor_loss), so that the
                               # imitation changes the hop only
   hop_bc_actor_only: false    # not in the paper: that step trains the actor θ (and std) alone, not the teacher encoder θᵗ
   hop_mix: 0.0                # not in the paper (0 = the paper): β_mix, where the reference hop is defined a robot
-                              # executes (1 - β_mix)·a + β_mix·a_ref (dynawm.hop_mix_weight; README "Choices ... (training)")
+                              # executes (1 - β_mix)·a + β_mix·a_ref (dynawm.hop_mix_weight; docs/choices.md)
   hop_mix_iterations: [0, 0]  # absolute iterations: β_mix = hop_mix up to the first, linearly 0 at the second
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]
-  # actor/critic (profile `paper` below). The CPU default is smaller, chosen from README.md "Benchmarks".
+  # actor/critic (profile `paper` below). The CPU default is smaller, chosen from docs/benchmarks.md.
   activation: relu            # encoders, actor, critic, predictor. CTS uses elu (profile `paper`); relu is
                               # 10% faster on CPU, where elu's exp is the largest non-matmul cost (bench_train.md)
   latent_dim: 32              # size of zᵗ, zˢ (CTS)
@@ -227,10 +227,10 @@ runner:
 schedules:
   paper:                      # the paper's setup alone (§IV-A curriculum, Table III rewards, no stair aids)
     - {name: curriculum, until: 1500, new_env: false, set: []}
-  flat:                       # flat ground only, 512 robots: balance and velocity tracking (README "Results")
+  flat:                       # flat ground only, 512 robots: balance and velocity tracking (docs/experiments.md)
     - {name: flat, until: 700, new_env: false, set: [env.terrain.mode=flat, runner.num_envs=512]}
   stairs:                     # the default: a policy that climbs Table II's box stairs and drives on flat ground.
-                              # Stages after `walk` are not in the paper (README "Where we depart from the paper")
+                              # Stages after `walk` are not in the paper (README "Train")
     - name: walk              # the paper's curriculum on the height-field grid: gait, balance, command tracking
       until: 400
       new_env: false

@@ -10,7 +10,7 @@ collect and update take no branch of their own for them.
 Not in the paper: the reference-hop aids, `HopAids` at the end of the file, idle at the defaults.
 Naming: D_t / D_s = one group's rows of the whole rollout (CleanRL's b_), mb_ = one minibatch; θᵗ teacher encoder,
 θˢ student encoder, θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
-Checkpoint files: checkpoint.py. Paper contradictions and the choices made: README.md ("Choices ... (training)").
+Checkpoint files: checkpoint.py. Paper contradictions and the choices made: docs/choices.md.
 """
 import copy
 import math
@@ -506,7 +506,7 @@ class DynaWM:
         return {**{tag: L.item() for tag, L in L_ppo.items()}, "entropy": entropy.item(), "approx_kl": kl}
 
     def value_step(self, mb_t: Group, mb_s: Group) -> dict:
-        """Line 12: φ ← φ − α_ppo ∇L^value (eq. 3), on both groups (README choices)."""
+        """Line 12: φ ← φ − α_ppo ∇L^value (eq. 3), on both groups (docs/choices.md)."""
         mb_value = self.agent.value(both(mb_t, mb_s, "priv"), both(mb_t, mb_s, "hist"))
         L_value = (mb_value - both(mb_t, mb_s, "returns")).square().mean()
         self._step("value", "loss_value", L_value)
@@ -550,7 +550,7 @@ class DynaWM:
         """Adaptive α_ppo on the KL of each minibatch (rsl_rl / CTS); applies to the PPO and value steps.
 
         The world-model step moves the policy too, through θᵗ: measured here, one epoch of L_pred steps at
-        α_wm = 1e-3 alone gave KL ≈ 0.007 (README.md, training choices), so with a fixed α_wm the schedule shrank
+        α_wm = 1e-3 alone gave KL ≈ 0.007 (docs/choices.md), so with a fixed α_wm the schedule shrank
         α_ppo to its floor and PPO stopped learning. So the θᵗ group of the 'wm' optimizer runs at
         min(α_wm, α_ppo): the world model never moves the teacher encoder faster than PPO may. ω keeps α_wm.
         """
@@ -645,7 +645,7 @@ def main(argv=None) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Not in the paper: the reference-hop aids (README "Choices ... (training)"). Idle at the defaults, the paper's
+# Not in the paper: the reference-hop aids (docs/choices.md). Idle at the defaults, the paper's
 # (algorithm.hop_mix = hop_bc_coef = 0). DynaWM calls them at two points: HopAids.execute in collect (the action
 # the robots execute) and HopAids.imitation_step in update, after the PPO step.
 # ---------------------------------------------------------------------------------------------------------
@@ -661,7 +661,7 @@ def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tenso
     """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
     zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor
     weighs it): holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs
-    in the hop and nothing else (README "Choices ... (training)")."""
+    in the hop and nothing else (docs/choices.md)."""
     free = torch.isnan(ref)
     gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
     return gap.square().sum() / free.sum().clamp(min=1)

@@ -172,7 +172,7 @@ def make_env(cfg_env: dict, num_envs: int, seed: int, ckpt: dict, privileged: bo
 
     The stall termination is switched off: it is a training aid of the stairs-practice stages (not in the paper),
     and a test that kept it would end a robot that stops for termination.stall_time_s as a fall, where the
-    protocol calls it stalled at the time limit and gives it the whole time to climb (README "Correction").
+    protocol calls it stalled at the time limit and gives it the whole time to climb (docs/choices.md).
     """
     import config
     import env as envmod

@@ -137,7 +137,7 @@ class PlainResBlock(nn.Module):
 
 
 class WorldModel(nn.Module):
-    """W_ω (eq. 4): predicts s_{t+1} from [zᵗ_t, s_t] (and a_t if configured, see README.md, training choices).
+    """W_ω (eq. 4): predicts s_{t+1} from [zᵗ_t, s_t] (and a_t if configured, see docs/choices.md).
 
     kind "res" / "resnet": input Dense -> num_blocks residual blocks -> output Dense;
     kind "mlp": the shallow 4-layer MLP of the MLP-WM ablation.

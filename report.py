@@ -11,7 +11,7 @@ from metrics import (OUTCOME_FELL, OUTCOME_LEFT_LANE, OUTCOME_NAMES, OUTCOME_STA
 
 
 # ==============================================================================================
-# Evaluation protocol (the paper states none; README.md, "Evaluation")
+# Evaluation protocol (the paper states none; docs/choices.md, "Evaluation protocol")
 # ==============================================================================================
 ROOT = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(ROOT, "paper_results.json")
@@ -72,7 +72,7 @@ def representation_metrics(samples: dict) -> dict:
     robots = len(np.unique(samples["agent"]))
     out = {"num_samples": int(len(samples["height"])), "num_robots": int(robots)}
     enough = out["num_samples"] >= 10 and robots >= 2
-    # a fitted map (ridge probe, CCA) on few robots reads their noise: CCA was 1.00 on 11 (README "Evaluation")
+    # a fitted map (ridge probe, CCA) on few robots reads their noise: CCA was 1.00 on 11 (docs/choices.md)
     fit = enough and robots >= pp["min_robots_fit"]
     for enc in ("teacher", "student"):
         z = samples.get(enc)
@@ -236,7 +236,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                    + ("; representation probe only (--probe-only)" if pr.get("probe_only") else "")
                    + ("; flat-ground test only (--flat-only)" if pr.get("flat_only") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
-            "(paper_results.json); protocol in README.md, \"Evaluation\".", ""]
+            "(paper_results.json); protocol in docs/choices.md.", ""]
 
     probed = [r for r in results_list if "representation" in r]     # none in --flat-only results
     if probed:

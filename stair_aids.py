@@ -34,8 +34,8 @@ class StairAids:
         self.env = env
         cfg, N = env.cfg, env.num_envs
         # robots whose column is a stairs-up tile: where the stepping aids (stairs_air_time, stairs_clearance) pay
-        # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, README);
-        # rewards.stepping_aids_where: everywhere pays them on every tile (a stepping stage, README)
+        # (in stairs mode every lane climbs, so the aids pay everywhere: a stairs-practice stage, docs/experiments.md);
+        # rewards.stepping_aids_where: everywhere pays them on every tile (a stepping stage, docs/experiments.md)
         stairs_up_cols = [c for c, t in enumerate(env.terrain.types) if t == "stairs_up"]
         self.on_stairs_up = np.isin(env.terrain_type, stairs_up_cols) | env.on_lane
         where = cfg["rewards"]["stepping_aids_where"]
@@ -91,7 +91,7 @@ class StairAids:
     # Reward terms, not in Table III. Each returns the unweighted term (N,); the weight is in config.
     # ------------------------------------------------------------------------------------------
     def _reward_stairs_air_time(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
+        # Stepping aid, not in Table III (docs/choices.md; weight 0 = the paper): on stairs-up tiles,
         # while v_x is commanded, each touchdown pays its flight time above air_time_min, capped at
         # air_time_max (legged_gym's feet_air_time, positive part). A vertical riser needs a lifted wheel.
         r = self.env.cfg["rewards"]
@@ -99,7 +99,7 @@ class StairAids:
         return paid.sum(1) * self._stepping_aid_on()
 
     def _reward_stairs_clearance(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles,
+        # Stepping aid, not in Table III (docs/choices.md; weight 0 = the paper): on stairs-up tiles,
         # while v_x is commanded, each wheel off the ground earns its height above the terrain under its
         # centre, up to clearance_max and divided by it (0..2 per robot): a riser h needs h of clearance.
         env, r = self.env, self.env.cfg["rewards"]
@@ -108,7 +108,7 @@ class StairAids:
         return lifted.sum(1) * self._stepping_aid_on()
 
     def _reward_stairs_climb(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): on stairs-up tiles, while v_x
+        # Stepping aid, not in Table III (docs/choices.md; weight 0 = the paper): on stairs-up tiles, while v_x
         # is commanded, the height (m) by which the ground under both wheels rises above its highest so far in
         # this episode (climb_best, a ratchet), per second; weight x dt x this = weight x metres climbed. A
         # climb pays once, whether or not the robot falls after it.
@@ -116,11 +116,11 @@ class StairAids:
         return gain / self.env.dt * self._stepping_aid_on()
 
     def _reward_stairs_hop_ref(self):
-        # Stepping aid, not in Table III (README "Choices"; weight 0 = the paper): a reference hop for a box
+        # Stepping aid, not in Table III (docs/choices.md; weight 0 = the paper): a reference hop for a box
         # riser, as knee angles by the distance d from a wheel's front to the riser ahead of it (riser_distance):
         # crouch, extend, then tuck until the wheel is over the riser. Each wheel in a zone earns
         # exp(-((q_knee - q_ref) / hop_ref_sigma)^2) (0..2 per robot). Zones and angles come from a scripted
-        # hop over the shipped teacher that lands on 12 cm box treads (README "Results").
+        # hop over the shipped teacher that lands on 12 cm box treads (docs/experiments.md).
         r = self.env.cfg["rewards"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
         ref = hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"])
@@ -188,7 +188,7 @@ class StairAids:
 
         Not in the paper (stall_time_s 0 = off): in a stairs-practice stage, stopping in front of a riser
         keeps every reward but v_x tracking, and the policies learned to stop there rather than risk a
-        fall (README "Results"); ending the episode after a stall makes it cost what a fall costs.
+        fall (docs/experiments.md); ending the episode after a stall makes it cost what a fall costs.
         """
         env, t = self.env, self.env.cfg["termination"]
         if t["stall_time_s"] <= 0:    # off (the paper): no per-step work

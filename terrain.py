@@ -20,8 +20,8 @@ def flat_world(cfg: dict) -> dict:
     Flat mode is one tile with `border` around it. A robot told to drive straight covers up to
     max|v_x| * episode_length_s (16 m for Table IV's 0.8 m/s over 20 s), and at the map's edge it falls
     into the void: with the 5 m border, robots with a forward-only command (the stairs recipe's
-    0.3-0.6 m/s, heading 0) left the 9 m half-map after 16-20 s and were counted as falls (README
-    "Choices"). 1.5x the command covers a robot that overshoots it. The other modes keep their border.
+    0.3-0.6 m/s, heading 0) left the 9 m half-map after 16-20 s and were counted as falls (docs/choices.md).
+    1.5x the command covers a robot that overshoots it. The other modes keep their border.
     """
     t = cfg["terrain"]
     if t["mode"] != "flat":

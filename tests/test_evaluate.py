@@ -380,13 +380,13 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
-# README "Results"; the others 600
+# docs/experiments.md; the others 600
 SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "dynawm-hop-block.pt": 2900, "cts-hop.pt": 3100}
 
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
-    # README "Results": every shipped policy loads with today's code (config.LEGACY_VALUES fills newer keys)
+    # docs/experiments.md: every shipped policy loads with today's code (config.LEGACY_VALUES fills newer keys)
     path = os.path.join(ROOT, "checkpoints", name)
     assert os.path.getsize(path) < 4e6
     cfg, agent, ckpt = ev.load_agent(path)
@@ -406,7 +406,7 @@ def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
 
 
 def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
-    # the shipped teacher alone stops at a 12 cm box riser (README); with the reference hop its two robots
+    # the shipped teacher alone stops at a 12 cm box riser (docs/experiments.md); with the reference hop its two robots
     # (noise off: alike) land on a tread. Zones below -1 m switch the reference off, and so does β_mix = 0.
     ckpt = os.path.join(ROOT, "checkpoints", "dynawm.pt")
     base = ["evaluate.py", ckpt, "--reference-hop", "--agents", "2", "--risers", "0.12", "--set", "env.sim.nthread=1"]
@@ -435,7 +435,7 @@ def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
 
 
 def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
-    # README "Handing the reference over slowly": the teacher of dynawm-hop.pt, with no reference (β_mix = 0),
+    # docs/experiments.md, the anneal: the teacher of dynawm-hop.pt, with no reference (β_mix = 0),
     # reaches the top of a 12 cm flight of 6 box steps, where the teacher of dynawm.pt stalls (test above)
     ckpt = os.path.join(ROOT, "checkpoints", "dynawm-hop.pt")
     r = _run(["evaluate.py", ckpt, "--reference-hop", "--hop-mix", "0", "--agents", "2", "--risers", "0.12",
@@ -456,7 +456,7 @@ def test_reference_hop_ends_a_trial_at_the_landing_s_end_not_in_a_fall():
 
 def test_evaluation_envs_have_no_stall_termination():
     # dynawm-hop.pt trained with stall_time_s 3 (a practice-stage aid); in a test a robot whose stall timer has run
-    # past it must not end its episode as a fall (README "Correction")
+    # past it must not end its episode as a fall (docs/choices.md)
     agent, ckpt, c = shipped_one_thread("dynawm-hop.pt")
     assert c["termination"]["stall_time_s"] == 3.0
     env = ev.make_env(ev.scene_env_cfg(c, [report._lane(0.32, 0.12, 6)], 0.5, 5.0), 2, 0, ckpt)
@@ -475,9 +475,9 @@ def shipped_one_thread(name):
 
 @pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
 def test_shipped_hop_student_climbs_the_table_ii_flights(name):
-    # README "Longer on the lanes": the deployed students of the hop policies (blind: encoder on 5 steps of
+    # docs/experiments.md, the student: the deployed students of the hop policies (blind: encoder on 5 steps of
     # proprioception) climb 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
-    # dynawm.pt's student reaches no 12 cm flight (README "Stairs")
+    # dynawm.pt's student reaches no 12 cm flight (docs/experiments.md)
     agent, ckpt, env_cfg = shipped_one_thread(name)
     lanes = [report._lane(0.32, 0.12, 10), report._lane(0.32, 0.16, 10)]
     out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
@@ -486,7 +486,7 @@ def test_shipped_hop_student_climbs_the_table_ii_flights(name):
 
 @pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
 def test_shipped_hop_students_keep_their_feet_on_flat_ground(name):
-    # README "Correction": under their training commands (forward, heading 0) the students of both hop policies
+    # docs/choices.md: under their training commands (forward, heading 0) the students of both hop policies
     # drive 20 s on flat ground without a fall (8 robots, noise off); while the flat map ended 9 m out, 6 of
     # dynawm-hop.pt's 8 robots drove off its edge and counted as falls
     agent, ckpt, env_cfg = shipped_one_thread(name)

@@ -178,7 +178,7 @@ def test_paper_profile_and_flags_resolve():
     assert flat["env"]["terrain"]["mode"] == "flat" and flat["runner"]["num_envs"] == 512
     assert flat["runner"]["max_wall_min"] == 30.0
     for bad in ("-1", "0"):
-        with pytest.raises(train.ConfigError, match="runner.max_wall_min must be a positive number"):
+        with pytest.raises(train.ConfigError, match=r"runner.max_wall_min=-?[0-9.]+: must lie in \(0.0, ∞\)"):
             train.resolve_config(train.parse_args(["--max-minutes", bad]))
 
 
@@ -288,10 +288,10 @@ def test_resume_can_switch_on_the_reference_hop_imitation(tmp_path):
 def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys):
     last, before, e = two_iterations(tmp_path, capsys)
     longer = ["--set", "env.observation.history_len=7", "--iterations", "3", "--run-dir", e]
-    # a longer history does not fit the saved student: one line naming the network and --new-student
+    # a longer history does not fit the saved student: one line naming the key and --new-student
     assert main_in_process("--resume", last, "--new-env", *longer) == 2
     err = capsys.readouterr().err.strip()
-    assert "student_encoder" in err and "--new-student" in err and len(err.splitlines()) == 1, err
+    assert "env.observation.history_len=5, this run 7" in err and "--new-student" in err and len(err.splitlines()) == 1, err
     assert main_in_process("--resume", last, "--new-student", *longer) == 2
     assert "--new-student needs --resume and --new-env" in capsys.readouterr().err
     # with --new-student: the teacher side continues its weights and Adam state, the student restarts
