@@ -92,7 +92,12 @@ def save_checkpoint(path: str, ckpt: dict) -> None:
 
 
 def read_checkpoint(path: str) -> dict:
-    """torch.load(weights_only=True) with one-line errors for a missing file or a file that is no checkpoint."""
+    """torch.load(weights_only=True) with one-line errors for a missing file, a folder, or a file that is no
+    checkpoint."""
+    if os.path.isdir(path):
+        hint = next((os.path.join(path, n) for n in ("final.pt", "checkpoints/final.pt", "last.pt",
+                                                     "checkpoints/last.pt") if os.path.isfile(os.path.join(path, n))), None)
+        raise ValueError(f"{path} is a folder, not a checkpoint file" + (f" (did you mean {hint}?)" if hint else ""))
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint not found: {path}")
     if not zipfile.is_zipfile(path):                 # torch.save writes a zip archive

@@ -252,9 +252,8 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
     """
     p = PROTOCOL
     v = float(command_vx)
-    scene = stairs_scene()
-    longest = max(_nominal_distance(scene, ln, scene["start_x"], p["goal_past_top_m"]) for ln in lanes)
-    episode_s = p["time_factor"] * longest / v * 1.1 + 1.0  # the env's own time-out never comes first
+    dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
+    episode_s = 1.1 * stairs_steps(lanes, v, dt) * dt + 1.0   # the env's own time-out never comes first
     c = scene_env_cfg(cfg_env, lanes, v, episode_s, friction, noise, randomize, overrides)
     n = len(lanes) * agents_per_lane
     env = make_env(c, n, seed, ckpt, privileged=policy == "teacher")     # the student needs no s_t
@@ -569,16 +568,6 @@ def _default_out(ckpt_path: str) -> str:
     return os.path.join("runs", f"eval-{stem}")
 
 
-def check_checkpoint_path(path: str) -> None:
-    """EvalError for a checkpoint argument that names no file (a folder, a missing path)."""
-    if os.path.isdir(path):
-        hint = next((os.path.join(path, n) for n in ("final.pt", "checkpoints/final.pt", "last.pt",
-                                                     "checkpoints/last.pt") if os.path.isfile(os.path.join(path, n))), None)
-        raise EvalError(f"{path} is a folder, not a checkpoint file" + (f" (did you mean {hint}?)" if hint else ""))
-    if not os.path.isfile(path):
-        raise EvalError(f"checkpoint not found: {path}")
-
-
 def _read_results(path: str) -> dict:
     try:
         with open(path) as f:
@@ -707,8 +696,6 @@ def main(argv=None) -> int:
     # threads for the cores (measured: 2.7 ms per tiny matmul on a busy 2-core machine)
     torch.set_num_threads(1)
     try:
-        for path in ([a.checkpoint] if a.checkpoint else []) + [c for c in (a.compare or []) if not c.endswith(".json")]:
-            check_checkpoint_path(path)
         for flag, path in (("--out", a.out), ("--export", a.export)):
             if path:
                 check_output_dir(path, flag)
