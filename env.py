@@ -255,16 +255,15 @@ class WheelLeggedEnv:
         done = (terminated | time_out) & ~frozen
         time_out &= ~terminated & ~frozen
 
-        # the final privileged state of every robot, before any reset (timeout bootstrapping, WM targets)
-        scan = final_priv = None
+        # s_{t+1} of a robot whose episode ends here is its state before the reset (timeout bootstrapping, WM targets)
+        ids = np.flatnonzero(done)
+        scan = ended = None
         if self.privileged:
             scan = self._height_scan()
-            final_priv = self._privileged(self._proprio(clean=True), scan)
-            final_priv[unstable] = 0.0
+            ended = self._privileged(self._proprio(clean=True, ids=ids), scan[ids], ids)
 
-        info = {"time_outs": time_out, "final_privileged": final_priv, "episode": {}, "unstable": unstable,
+        info = {"time_outs": time_out, "final_privileged": None, "episode": {}, "unstable": unstable,
                 "num_unstable": int(unstable.sum())}
-        ids = np.flatnonzero(done)
         if len(ids):
             info["episode"] = self._episode_stats(ids)
             self._update_curriculum(ids)
@@ -282,10 +281,13 @@ class WheelLeggedEnv:
         self.last_joint_vel = self.joint_vel.copy()
         self.last_base_vel_w = self._qvel[:, 0:3].copy()
         obs = self._observe(ids, scan)
-        # a robot that goes on has s_{t+1} = the next privileged observation, with the command updated above
-        # (resample, heading controller); built before that update, its command entries were one step old
+        # a robot that goes on has s_{t+1} = its next privileged observation, with the command updated above
+        # (resample, heading controller)
         if self.privileged:
-            final_priv[~done] = self.last_obs["privileged"][~done]
+            final_priv = self.last_obs["privileged"].copy()
+            final_priv[ids] = ended
+            final_priv[unstable] = 0.0
+            info["final_privileged"] = final_priv
         info["terrain_level"] = float(self.terrain_level.mean())
         return obs, reward.astype(np.float32), done, info
 
@@ -327,15 +329,16 @@ class WheelLeggedEnv:
         self.wheel_pos_w[ids] = xpos[:, self.wheel_bodies]
         self.terrain_label[ids] = self.terrain.labels[self.terrain_level[ids], self.terrain_type[ids]]
 
-    def _proprio(self, clean: bool) -> np.ndarray:
+    def _proprio(self, clean: bool, ids=slice(None)) -> np.ndarray:
+        """o_t of the robots `ids` (all by default; noise is drawn for all robots only)."""
         sc = self.cfg["observation"]["scales"]
         o = np.concatenate([
-            self.base_ang_vel * sc["ang_vel"],                                   # 3
-            self.projected_gravity,                                              # 3
-            self.commands * np.array([sc["lin_vel_cmd"], sc["ang_vel_cmd"]]),    # 2
-            self.joint_pos[:, LEG] - self.default_joint_pos[LEG],                # 6
-            self.joint_vel * sc["joint_vel"],                                    # 8
-            self.actions,                                                        # 8
+            self.base_ang_vel[ids] * sc["ang_vel"],                              # 3
+            self.projected_gravity[ids],                                         # 3
+            self.commands[ids] * np.array([sc["lin_vel_cmd"], sc["ang_vel_cmd"]]),   # 2
+            self.joint_pos[ids][:, LEG] - self.default_joint_pos[LEG],           # 6
+            self.joint_vel[ids] * sc["joint_vel"],                               # 8
+            self.actions[ids],                                                   # 8
         ], 1)
         if not clean and self.cfg["observation"]["noise"]["enabled"]:
             o = o + self.rng.uniform(-1, 1, o.shape) * self._noise_vec
@@ -354,18 +357,20 @@ class WheelLeggedEnv:
         h = self.terrain.height_at(pos[:, :1] + c * px - s * py, pos[:, 1:2] + s * px + c * py)
         return np.clip(pos[:, 2:3] - h - np.float32(self.nominal_height), -1.0, 1.0)
 
-    def _privileged(self, proprio_clean, scan) -> np.ndarray:
+    def _privileged(self, proprio_clean, scan, ids=slice(None)) -> np.ndarray:
+        """s_t of the robots `ids` (all by default) from their clean o_t and height scan."""
         sc = self.cfg["observation"]["scales"]
-        ground = self.terrain.height_at(self.base_pos[:, 0], self.base_pos[:, 1])
-        dyn = np.concatenate([self.friction[:, None], self.restitution[:, None], self.added_mass[:, None],
-                              self.com_offset, self.motor_strength[:, None], self.kp_factor[:, None],
-                              self.kd_factor[:, None]], 1)
+        pos = self.base_pos[ids]
+        ground = self.terrain.height_at(pos[:, 0], pos[:, 1])
+        dyn = np.concatenate([self.friction[ids, None], self.restitution[ids, None], self.added_mass[ids, None],
+                              self.com_offset[ids], self.motor_strength[ids, None], self.kp_factor[ids, None],
+                              self.kd_factor[ids, None]], 1)
         return np.concatenate([
             proprio_clean,                                                       # 30
-            self.base_lin_vel * sc["lin_vel"],                                   # 3
-            (self.base_pos[:, 2] - ground)[:, None],                             # 1
+            self.base_lin_vel[ids] * sc["lin_vel"],                              # 3
+            (pos[:, 2] - ground)[:, None],                                       # 1
             scan,                                                                # nx * ny
-            self.wheel_forces.reshape(-1, 6) * sc["contact_force"],              # 6
+            self.wheel_forces[ids].reshape(-1, 6) * sc["contact_force"],         # 6
             dyn,                                                                 # 9
         ], 1).astype(np.float32)
 
