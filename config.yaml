@@ -165,11 +165,11 @@ algorithm:
                               # stairs-up rows, a step of its own optimizer after each PPO step (docs/choices.md)
   lr_hop_bc: 1.0e-4           # fixed rate of that step (not the KL schedule of α_ppo)
   hop_bc_anchor: 0.0          # not in the paper (0 = off): weight of L_hop_anchor in that step, which holds every action
-                              # the reference does not set at the rollout's mean (dynawm.hop_anchor_loss), so that the
-                              # imitation changes the hop only
+                              # the reference does not set at the rollout's mean (stair_aids.hop_anchor_loss), so that
+                              # the imitation changes the hop only
   hop_bc_actor_only: false    # not in the paper: that step trains the actor θ (and std) alone, not the teacher encoder θᵗ
   hop_mix: 0.0                # not in the paper (0 = the paper): β_mix, where the reference hop is defined a robot
-                              # executes (1 - β_mix)·a + β_mix·a_ref (dynawm.hop_mix_weight; docs/choices.md)
+                              # executes (1 - β_mix)·a + β_mix·a_ref (stair_aids.hop_mix_weight; docs/choices.md)
   hop_mix_iterations: [0, 0]  # absolute iterations: β_mix = hop_mix up to the first, linearly 0 at the second
 
 policy:

@@ -7,14 +7,14 @@ at student_every 4); `DynaWM.update` takes the teachers' rows D^t and the studen
 epochs of L_moment (eq. 8) + λ·L_mse (eq. 9) with the EMA of eq. 7 (lines 14-18), one method per step.
 The baselines (§IV-B) are Agent variants: the networks they have and what PPO's encoder and the critic see;
 collect and update take no branch of their own for them.
-Not in the paper: the reference-hop aids, `HopAids` at the end of the file, idle at the defaults.
+Not in the paper: the reference-hop action mix, `HopAids` of stair_aids.py, idle at the defaults.
 Naming: D_t / D_s = one group's rows of the whole rollout (CleanRL's b_), mb_ = one minibatch; θᵗ teacher encoder,
 θˢ student encoder, θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
-Checkpoint files: checkpoint.py. Paper contradictions and the choices made: docs/choices.md.
+Checkpoint files: checkpoint.py; the learner's benchmark: bench.py update.
+Paper contradictions and the choices made: docs/choices.md.
 """
 import copy
 import math
-import time
 from collections import defaultdict
 from dataclasses import dataclass, fields
 from typing import Optional
@@ -25,6 +25,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from networks import Actor, Critic, Encoder, RunningNorm, WorldModel, mlp, WORLD_MODELS
+from stair_aids import HopAids
 
 METHODS = ("dynawm", "cts", "rma", "robust")
 NETWORKS = ("obs_norm", "priv_norm", "teacher_encoder", "student_encoder", "target_encoder", "predictor",
@@ -567,174 +568,3 @@ class DynaWM:
                 g["lr"] = lr
         if "wm" in self.optimizers:
             self.optimizers["wm"].param_groups[0]["lr"] = min(self.alg["lr_wm"], lr)
-
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Benchmark of the learner:  python dynawm.py --bench
-# ---------------------------------------------------------------------------------------------------------
-def matmul_gflops(n: int = 2048, repeats: int = 10, trials: int = 3) -> float:
-    """Plain float32 n×n matmul throughput on this machine, best of `trials` (the learner's reference)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = float("inf")
-    for _ in range(trials):
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            a @ b
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n ** 3 * repeats / best / 1e9
-
-
-def bench_update(cfg: dict, num_envs: int, num_obs: int, num_privileged: int, history_len: int,
-                 num_actions: int, trials: int = 3) -> dict:
-    """Time DynaWM.update on a synthetic rollout of the configured size (no env; best of `trials`, since the
-    machine may be shared), count its matmul FLOPs with torch's FlopCounterMode, and time the per-step
-    inference that collection adds to the simulation."""
-    from torch.utils.flop_counter import FlopCounterMode
-    agent = Agent(cfg, num_obs, num_privileged, history_len, num_actions)
-    trainer = DynaWM(agent, cfg, num_envs, "cpu")
-    T = cfg["algorithm"]["num_steps"]
-    buf = Rollout(agent, T, num_envs, num_actions, "cpu")
-    for name in ("obs", "hist", "priv", "next_priv", "actions", "mean", "rewards", "values"):
-        x = getattr(buf, name)
-        if x is not None:
-            x.normal_()
-    buf.dones.bernoulli_(0.01)
-    buf.log_prob.copy_(gaussian_log_prob(buf.actions, buf.mean, buf.log_std))
-    trainer.update(buf)                                               # warm-up
-    with FlopCounterMode(display=False) as counter:
-        trainer.update(buf)
-    update_s = float("inf")
-    for _ in range(trials):
-        t0 = time.perf_counter()
-        trainer.update(buf)
-        update_s = min(update_s, time.perf_counter() - t0)
-    o, s, h = buf.obs[0], buf.priv[0] if buf.priv is not None else None, buf.hist[0] if buf.hist is not None else None
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        for _ in range(T):
-            trainer._act_mean(o, s, h)
-            agent.value(s, h)
-    infer_s = time.perf_counter() - t0
-    flops = counter.get_total_flops()
-    mm = matmul_gflops()
-    return {"variant": variant_name(cfg), "num_envs": num_envs, "samples": T * num_envs,
-            "update_s": round(update_s, 3), "inference_s_per_iteration": round(infer_s, 3),
-            "update_gflop": round(flops / 1e9, 2), "learner_gflops": round(flops / update_s / 1e9, 1),
-            "matmul_gflops": round(mm, 1), "fraction_of_matmul": round(flops / update_s / 1e9 / mm, 3)}
-
-
-def main(argv=None) -> None:
-    """CLI: --bench, the learner's timing at the configured sizes (checkpoint.py --slim writes a shipping copy)."""
-    import argparse
-    import json
-    from config import load_config
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bench", action="store_true", required=True, help="time one update on a synthetic rollout")
-    p.add_argument("--config", default="config.yaml")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-    p.add_argument("--num-envs", type=int, default=None)
-    p.add_argument("--trials", type=int, default=3, help="timed updates; the best one counts")
-    p.add_argument("--dims", type=int, nargs=4, default=[30, 236, 5, 8], metavar=("OBS", "PRIV", "H", "ACT"),
-                   help="observation sizes of the synthetic rollout (default: this repo's env)")
-    args = p.parse_args(argv)
-    cfg = load_config(args.config, args.set)
-    n = args.num_envs or cfg["runner"]["num_envs"]
-    print(json.dumps(bench_update(cfg, n, *args.dims, trials=args.trials)))
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Not in the paper: the reference-hop aids (docs/choices.md). Idle at the defaults, the paper's
-# (algorithm.hop_mix = hop_bc_coef = 0). DynaWM calls them at two points: HopAids.execute in collect (the action
-# the robots execute) and HopAids.imitation_step in update, after the PPO step.
-# ---------------------------------------------------------------------------------------------------------
-def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """Mean of (mean - ref)^2 over the entries where the reference is defined (not NaN); 0 where none is.
-    Not in the paper: a behaviour-cloning pull toward env.hop_ref_actions (algorithm.hop_bc_coef)."""
-    valid = ~torch.isnan(ref)
-    gap = torch.where(valid, mean - torch.nan_to_num(ref), torch.zeros_like(mean))
-    return gap.square().sum() / valid.sum().clamp(min=1)
-
-
-def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor) -> torch.Tensor:
-    """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
-    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor
-    weighs it): holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs
-    in the hop and nothing else (docs/choices.md)."""
-    free = torch.isnan(ref)
-    gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
-    return gap.square().sum() / free.sum().clamp(min=1)
-
-
-def hop_mix_weight(alg: dict, iteration: int) -> float:
-    """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
-    hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
-    absolute, so a resumed run continues the schedule where it stood."""
-    beta0, span = alg["hop_mix"], alg["hop_mix_iterations"]
-    if not (isinstance(span, (list, tuple)) and len(span) == 2):
-        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
-    start, end = span
-    if isinstance(beta0, bool) or not isinstance(beta0, (int, float)) or not 0.0 <= beta0 <= 1.0:
-        raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
-    if start > end:
-        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")
-    if beta0 == 0.0 or iteration >= end:
-        return 0.0
-    if iteration <= start:
-        return beta0
-    return beta0 * (end - iteration) / (end - start)
-
-
-class HopAids:
-    """Not in the paper: the action mix and the imitation step toward env.hop_ref_actions.
-
-    execute (in collect): where the reference hop is defined, the robots execute (1 - mix)·a + mix·a_ref, a part of
-    the environment for PPO: the buffer keeps the policy's own a_t. imitation_step (in update, hop_bc_coef > 0):
-    a step of its own optimizer 'hop_bc' toward the reference on the teachers' rows; its references are stored in
-    buf.ref_actions during collect.
-    """
-
-    def __init__(self, agent: Agent, alg: dict, step):
-        self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
-        self.imitates = bool(alg["hop_bc_coef"])
-
-    def imitation_params(self, ppo_params: list) -> list:
-        """The imitation step's networks: the PPO step's, or with hop_bc_actor_only the actor θ and std alone, so
-        that θᵗ, and with it the critic's input and the students' target zᵗ, stays with the paper's losses."""
-        return list(self.agent.actor.parameters() if self.alg["hop_bc_actor_only"] else ppo_params)
-
-    def execute(self, env, buf: Rollout, t: int, action: torch.Tensor, mix: float) -> torch.Tensor:
-        """The action the robots execute at step t: `action`, mixed with the reference where it is defined when
-        mix > 0; stores the reference of the state the action is taken in when buf.ref_actions is kept (the
-        imitation step keeps it)."""
-        if self.imitates and buf.ref_actions is None:
-            buf.ref_actions = torch.full(buf.actions.shape, float("nan"), device=action.device)
-        if buf.ref_actions is None and not mix:
-            return action
-        ref = torch.as_tensor(env.hop_ref_actions(), device=action.device).float()
-        if buf.ref_actions is not None:
-            buf.ref_actions[t] = ref
-        return action if not mix else torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
-
-    def imitation_step(self, mb_t: Group) -> dict:
-        """Imitate the reference hop where it is defined, a step of its own optimizer at a fixed rate, so that the KL
-        schedule of the PPO step does not brake it; with hop_bc_anchor, every other entry is held at the rollout's
-        mean (pre-update). Teacher rows only: the teacher sees the riser in its height scan; a student's zˢ does not
-        show the distance to it, and imitating there pulled the actor into the crouch everywhere (every robot fell
-        in 0.4 s). Idle (hop_bc_coef = 0, or no teacher rows): nothing."""
-        if not self.imitates or not len(mb_t):
-            return {}
-        ag, alg, out = self.agent, self.alg, {}
-        mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
-        L_hop_bc = hop_bc_loss(mean, mb_t.ref_actions)
-        L_imitate = L_hop_bc
-        if alg["hop_bc_anchor"]:
-            out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
-            L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
-        self.step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
-        return {"loss_hop_bc": L_hop_bc.item(), **{tag: L.item() for tag, L in out.items()}}
-
-
-if __name__ == "__main__":
-    main()

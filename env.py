@@ -6,25 +6,19 @@ live in stair_aids.py and are reached through `self.aids` only (marked "stair ai
 
 Every robot lives in its own simulation of a `mujoco.batch.Batch`; all simulations share one terrain
 height field. State is read and written through `Batch.bind()` arrays, so observations, rewards, PD
-control and resets are numpy over robots with no Python loop over robots.
-
-    python env.py --bench [--num-envs N] [--seconds S]
-
-benchmarks raw `Batch.step` against the full `env.step`.
+control and resets are numpy over robots with no Python loop over robots. Its benchmark: python bench.py env.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
-import time
 
 import mujoco
 import numpy as np
 from mujoco import batch as mjbatch
 
-from config import ConfigError, check_ranges, default_env_config, load_config, merge_config
+from config import ConfigError, check_ranges, default_env_config, merge_config
 from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_rotate_inverse, restitution_to_dampratio,
                    robot_spec, yaw_of)
 from stair_aids import StairAids
@@ -655,87 +649,3 @@ class WheelLeggedEnv:
         self.rng.bit_generator.state = json.loads(d["rng"])
         self.last_obs = {k: np.asarray(v).copy() for k, v in d["last_obs"].items()}
         self._refresh_state()
-
-
-# ----------------------------------------------------------------------------------------------
-# Benchmark: raw Batch.step with a fixed PD law vs the full env.step, same model, same process.
-# ----------------------------------------------------------------------------------------------
-def bench(num_envs: int, seconds: float, overrides=()) -> dict:
-    """Robot control steps per second of raw physics and of env.step with random actions.
-
-    Random actions topple a robot within about 0.5 s, and env.step then resets it; a fallen robot
-    lying on the ground has several times the contacts of a standing one. So that both loops simulate
-    the same mix of standing and falling robots, the raw loop (env.step's PD law on the same kind of
-    random targets, and nothing else) restarts every robot from the home pose each 0.5 s, untimed.
-    """
-    cfg = load_config(None, overrides)["env"]
-    env = WheelLeggedEnv(cfg, num_envs, seed=0)
-    env.reset()
-    rng = np.random.default_rng(0)
-    actions = lambda: rng.uniform(-1, 1, (num_envs, 8)).astype(np.float32)  # noqa: E731
-    home = np.repeat(env.model.keyframe("home").id, num_envs)
-    start = env._qpos.copy()
-
-    ctl = env.cfg["control"]
-    scale = np.where(np.isin(np.arange(8), WHEEL), ctl["wheel_action_scale"], ctl["leg_action_scale"])
-
-    def raw_step():
-        # the same PD law and random targets as env.step's, with nothing else around Batch.step
-        target = scale * actions()
-        q_target = np.where(np.isin(np.arange(8), WHEEL), 0.0, env.default_joint_pos + target)
-        qd_target = np.where(np.isin(np.arange(8), WHEEL), target, 0.0)
-        for _ in range(env.decimation):
-            q = env._qpos[:, env.joint_qpos]
-            qd = env._qvel[:, env.joint_dof]
-            env._ctrl[:] = np.clip(env.kp0 * (q_target - q) + env.kd0 * (qd_target - qd),
-                                   -env.torque_limit, env.torque_limit)
-            env.batch.step()
-
-    def restart():
-        env.batch.reset(keyframe=home, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
-        env._qpos[:] = start
-        env.batch.forward()
-
-    def timed(fn, restart_every=None):
-        fn()
-        n, busy = 0, 0.0
-        while busy < seconds:
-            if restart_every and n % restart_every == 0:
-                restart()
-            t0 = time.perf_counter()
-            fn()
-            busy += time.perf_counter() - t0
-            n += 1
-        return n * num_envs / busy
-
-    # time spent inside Batch.step during env.step: the share of env.step that is physics, whatever
-    # the states; the rest is our numpy (observations, rewards, PD, resets)
-    physics = [0.0]
-    physics_step = env._physics_step
-
-    def timed_physics_step(failed):
-        t0 = time.perf_counter()
-        out = physics_step(failed)
-        physics[0] += time.perf_counter() - t0
-        return out
-
-    env._physics_step = timed_physics_step
-    t0 = time.perf_counter()
-    env_sps = timed(lambda: env.step(actions()))
-    physics_share = physics[0] / (time.perf_counter() - t0)
-    raw_sps = timed(raw_step, restart_every=int(round(0.5 / env.dt)))
-    return {"num_envs": num_envs, "raw_steps_per_s": round(raw_sps), "env_steps_per_s": round(env_sps),
-            "ratio": round(env_sps / raw_sps, 3), "env_physics_share": round(physics_share, 3)}
-
-
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bench", action="store_true", help="benchmark raw physics against env.step")
-    p.add_argument("--num-envs", type=int, default=1024)
-    p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. --set env.terrain.mode=flat")
-    a = p.parse_args()
-    if not a.bench:
-        p.error("nothing to do: pass --bench")
-    print(json.dumps(bench(a.num_envs, a.seconds, a.set)))

@@ -1,8 +1,9 @@
 """Evaluation of DynaWM checkpoints: the paper's protocol run in the simulator, policy export, and the CLI.
 
-The metrics are metrics.py's; the protocol's constants, the aggregation into cells, results.json, the tables and the
-figures report.py's; --video and --view video.py's; --reference-hop hop_check.py's (imports run evaluate -> video,
-hop_check -> report -> metrics; video and hop_check take this module's scene helpers inside their functions).
+The metrics are metrics.py's; the protocol's constants and grid, the paper's method labels, the progress bar, the
+aggregation into cells, results.json (written and read), the tables and the figures report.py's; --video and --view
+video.py's; --reference-hop hop_check.py's (imports run evaluate -> video, hop_check -> report -> metrics; video and
+hop_check take this module's scene helpers inside their functions).
 Importing this module stays cheap: torch, mujoco, env.py and matplotlib are imported only inside the functions that
 need them.
 """
@@ -10,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import math
 import os
 import signal
@@ -23,26 +23,17 @@ import hop_check
 import video
 from config import ConfigError, check_output_dir
 from metrics import MotionAccumulator, SuccessDetector, mean_std
-from report import (PROTOCOL, RESULTS_FORMAT, EvalError, _lane, aggregate_representation, check_same_robot,
-                    load_paper_results, representation_metrics, stairs_cell, write_compare, write_outputs)
+from report import (PAPER_KEYS, PROTOCOL, RESULTS_FORMAT, EvalError, Progress, _lane, aggregate_representation,
+                    check_same_robot, grid_lanes, load_paper_results, method_label, read_results,
+                    representation_metrics, stairs_cell, write_compare, write_outputs)
 
 
 # --quick: fewer robots and cells, each trial as long as the protocol's (a climber has the time to climb)
 QUICK = {"agents": 16, "treads_m": [0.32]}
 
-# Checkpoint variant (dynawm.variant_name) -> key of the paper's rows in paper_results.json.
-PAPER_KEYS = {"dynawm-res-mt": "ours", "dynawm-off-mt": "wo_wm", "dynawm-res-nomt": "wo_mt",
-              "rma": "rma", "cts": "cts", "robust": "robust"}
-
 # Randomization ranges neutralized when only friction is drawn (probe, Table V scenes).
 _NEUTRAL_RANGES = {"added_base_mass": 0.0, "com_x": 0.0, "com_y": 0.0, "com_z": 0.0, "kp_factor": 1.0,
                    "kd_factor": 1.0, "motor_strength": 1.0, "init_joint_factor": 1.0}
-
-
-def method_label(variant: str, paper: dict) -> str:
-    """The paper's name for a variant where it has one (e.g. 'Ours (w/o MT)'), else the variant."""
-    key = PAPER_KEYS.get(variant)
-    return paper["methods"][key] if key else variant
 
 
 # ----------------------------------------------------------------------------------------------
@@ -205,41 +196,6 @@ def stairs_steps(lanes: list, command_vx: float, dt: float, start_x=None) -> int
     return int(math.ceil(PROTOCOL["time_factor"] * longest / command_vx / dt))
 
 
-class Progress:
-    """One tqdm bar over a whole evaluation, in policy steps with an ETA; a section that ends before its
-    planned steps (every robot decided) fills the rest of its share at its end. It also keeps, per section
-    kind, the wall time and the robot control steps simulated (the work: frozen robots cost none)."""
-
-    def __init__(self, total: int, enabled: bool = True):
-        from tqdm import tqdm
-        self.bar = tqdm(total=total, unit="step", disable=not enabled, dynamic_ncols=True, file=sys.stderr)
-        self.left, self.kind, self.t0 = 0, None, time.perf_counter()
-        self.wall_s, self.robot_steps = {}, {}
-
-    def section(self, name: str, planned: int, kind: str) -> "Progress":
-        self.end()
-        self.left, self.kind, self.t0 = planned, kind, time.perf_counter()
-        self.bar.set_description(name)
-        return self
-
-    def step(self, robots: int) -> None:
-        """One policy step of `robots` simulated robots."""
-        self.robot_steps[self.kind] = self.robot_steps.get(self.kind, 0) + int(robots)
-        if self.left > 0:
-            self.bar.update(1)
-            self.left -= 1
-
-    def end(self) -> None:
-        if self.kind is not None:
-            self.wall_s[self.kind] = self.wall_s.get(self.kind, 0.0) + time.perf_counter() - self.t0
-        self.bar.update(self.left)
-        self.left, self.kind = 0, None
-
-    def close(self) -> None:
-        self.end()
-        self.bar.close()
-
-
 def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agents_per_lane: int,
                command_vx: float, seed: int, friction=None, noise=False, randomize=False, overrides=(),
                max_time_s=None, on_step=None, progress=None) -> dict:
@@ -387,11 +343,6 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
     res["num_robots"] = n
     res["run"] = (res["agent"] // len(lanes)) % runs                    # a robot's block, as in split_runs
     return res
-
-
-def grid_lanes(risers: list, treads: list) -> list:
-    """Lanes of the Table II grid at these risers and treads (m), tread-major."""
-    return [_lane(t, r, PROTOCOL["num_steps"]) for t in treads for r in risers]
 
 
 def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
@@ -568,21 +519,10 @@ def _default_out(ckpt_path: str) -> str:
     return os.path.join("runs", f"eval-{stem}")
 
 
-def _read_results(path: str) -> dict:
-    try:
-        with open(path) as f:
-            res = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise EvalError(f"cannot read results file {path}: {e}") from None
-    if not isinstance(res, dict) or res.get("format_version") != RESULTS_FORMAT or "robot" not in res:
-        raise EvalError(f"{path} is not a results.json of evaluate.py")
-    return res
-
-
 def _robot_of(path: str) -> dict:
     """{'checkpoint', 'robot'} of a checkpoint or results.json, for the --compare check."""
     if path.endswith(".json"):
-        res = _read_results(path)
+        res = read_results(path)
         return {"checkpoint": res["checkpoint"], "robot": res["robot"]}
     import checkpoint
     try:
@@ -597,7 +537,7 @@ def _robot_of(path: str) -> dict:
 def _results_for(path: str, out_dir: str, a, log) -> dict:
     """Evaluate a checkpoint into out_dir, or read a results.json written earlier."""
     if path.endswith(".json"):
-        return _read_results(path)
+        return read_results(path)
     res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
                                       log, risers=a.risers, probe_only=a.probe_only, flat_only=a.flat_only,
                                       treads=a.treads, quick=a.quick, progress=not a.no_progress)

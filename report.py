@@ -1,8 +1,11 @@
-"""Protocol constants, per-run cells (aggregation), and outputs: results.json, tables.md (Tables I, II, V), figures."""
+"""Protocol constants, per-run cells (aggregation), the progress bar, and outputs: results.json, tables.md (Tables I,
+II, V), figures."""
 from __future__ import annotations
 
 import json
 import os
+import sys
+import time
 
 import numpy as np
 
@@ -48,6 +51,11 @@ PROTOCOL = {
 }
 
 
+def grid_lanes(risers: list, treads: list) -> list:
+    """Lanes of the Table II grid at these risers and treads (m), tread-major."""
+    return [_lane(t, r, PROTOCOL["num_steps"]) for t in treads for r in risers]
+
+
 class EvalError(Exception):
     """A user-facing failure, printed as one line without a traceback."""
 
@@ -56,6 +64,17 @@ def load_paper_results() -> dict:
     """The paper's published numbers (Tables I, II, V)."""
     with open(PAPER_RESULTS) as f:
         return json.load(f)
+
+
+# Checkpoint variant (dynawm.variant_name) -> key of the paper's rows in paper_results.json.
+PAPER_KEYS = {"dynawm-res-mt": "ours", "dynawm-off-mt": "wo_wm", "dynawm-res-nomt": "wo_mt",
+              "rma": "rma", "cts": "cts", "robust": "robust"}
+
+
+def method_label(variant: str, paper: dict) -> str:
+    """The paper's name for a variant where it has one (e.g. 'Ours (w/o MT)'), else the variant."""
+    key = PAPER_KEYS.get(variant)
+    return paper["methods"][key] if key else variant
 
 
 def grid_risers(results: dict) -> list:
@@ -145,6 +164,44 @@ def stairs_cell(runs: list, select) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# Progress of an evaluation: the bar, and the wall time and work that results.json's "timing" reports
+# ----------------------------------------------------------------------------------------------
+class Progress:
+    """One tqdm bar over a whole evaluation, in policy steps with an ETA; a section that ends before its
+    planned steps (every robot decided) fills the rest of its share at its end. It also keeps, per section
+    kind, the wall time and the robot control steps simulated (the work: frozen robots cost none)."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        from tqdm import tqdm
+        self.bar = tqdm(total=total, unit="step", disable=not enabled, dynamic_ncols=True, file=sys.stderr)
+        self.left, self.kind, self.t0 = 0, None, time.perf_counter()
+        self.wall_s, self.robot_steps = {}, {}
+
+    def section(self, name: str, planned: int, kind: str) -> "Progress":
+        self.end()
+        self.left, self.kind, self.t0 = planned, kind, time.perf_counter()
+        self.bar.set_description(name)
+        return self
+
+    def step(self, robots: int) -> None:
+        """One policy step of `robots` simulated robots."""
+        self.robot_steps[self.kind] = self.robot_steps.get(self.kind, 0) + int(robots)
+        if self.left > 0:
+            self.bar.update(1)
+            self.left -= 1
+
+    def end(self) -> None:
+        if self.kind is not None:
+            self.wall_s[self.kind] = self.wall_s.get(self.kind, 0.0) + time.perf_counter() - self.t0
+        self.bar.update(self.left)
+        self.left, self.kind = 0, None
+
+    def close(self) -> None:
+        self.end()
+        self.bar.close()
+
+
+# ----------------------------------------------------------------------------------------------
 # Output: results.json, tables.md, figures
 # ----------------------------------------------------------------------------------------------
 def _json_default(x):
@@ -170,6 +227,18 @@ def write_json(path: str, obj) -> None:
     """Strict JSON (nan written as null)."""
     with open(path, "w") as f:
         json.dump(_clean_nan(json.loads(json.dumps(obj, default=_json_default))), f, indent=1)
+
+
+def read_results(path: str) -> dict:
+    """A results.json of evaluate.py (format RESULTS_FORMAT), every failure an EvalError."""
+    try:
+        with open(path) as f:
+            res = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise EvalError(f"cannot read results file {path}: {e}") from None
+    if not isinstance(res, dict) or res.get("format_version") != RESULTS_FORMAT or "robot" not in res:
+        raise EvalError(f"{path} is not a results.json of evaluate.py")
+    return res
 
 
 def _fmt(ms: dict | None, digits: int, spec: str = "f") -> str:

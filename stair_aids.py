@@ -1,16 +1,25 @@
-"""Stair aids, env side: stepping-aid rewards, the reference hop and the stall termination (not in the paper).
+"""The stair aids that are not in the paper: the environment side (StairAids) and the learner's action mix (HopAids).
 
-None of this is in the paper (docs/choices.md): in its config every aid term weighs 0 and stall_time_s is 0, and
-then the aids change nothing. WheelLeggedEnv holds one StairAids (`env.aids`) and calls it at marked points of its
-step and reset; the reward terms `_reward_<name>` here are weighted by env.rewards.scales like Table III's.
+None of this is in the paper (docs/choices.md): in its config every aid term weighs 0, stall_time_s is 0 and
+algorithm.hop_mix = hop_bc_coef = 0, and then the aids change nothing. Environment side: the stepping-aid rewards,
+the reference hop and the stall termination; WheelLeggedEnv holds one StairAids (`env.aids`) and calls it at marked
+points of its step and reset; the reward terms `_reward_<name>` here are weighted by env.rewards.scales like Table
+III's. Learner side, at the end of the file: the reference-hop action mix and imitation step; DynaWM holds one
+HopAids (`DynaWM.aids`). This file imports neither env.py nor dynawm.py: each side is handed the env or the agent.
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from config import ConfigError
 from robot import HIP, KNEE
+
+if TYPE_CHECKING:                       # type hints only: dynawm.py imports this file, and env.py needs no torch
+    import torch
+    from dynawm import Agent, Group, Rollout
 
 RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 
@@ -198,3 +207,99 @@ class StairAids:
         restart = moved | (np.abs(env.commands[:, 0]) <= 0.1)
         self.stall_anchor[restart] = env.base_pos[restart, :2]
         self.stall_timer = np.where(restart, 0.0, self.stall_timer + env.dt)
+
+
+# ----------------------------------------------------------------------------------------------
+# Learner side: the reference-hop action mix and imitation step (docs/choices.md). Idle at the defaults, the
+# paper's (algorithm.hop_mix = hop_bc_coef = 0). DynaWM calls them at two points: HopAids.execute in collect (the
+# action the robots execute) and HopAids.imitation_step in update, after the PPO step. torch is imported where it
+# is used, since env.py imports this file and the environment needs no torch.
+# ----------------------------------------------------------------------------------------------
+def hop_bc_loss(mean: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Mean of (mean - ref)^2 over the entries where the reference is defined (not NaN); 0 where none is.
+    Not in the paper: a behaviour-cloning pull toward env.hop_ref_actions (algorithm.hop_bc_coef)."""
+    import torch
+    valid = ~torch.isnan(ref)
+    gap = torch.where(valid, mean - torch.nan_to_num(ref), torch.zeros_like(mean))
+    return gap.square().sum() / valid.sum().clamp(min=1)
+
+
+def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tensor) -> torch.Tensor:
+    """Mean of (mean - old_mean)^2 over the entries where the reference is NaN (every action of a row outside its
+    zones, the wheels and abads inside them); 0 where there are none. Not in the paper (algorithm.hop_bc_anchor
+    weighs it): holds the rest of the policy at the rollout's own mean, so that imitating the hop changes the legs
+    in the hop and nothing else (docs/choices.md)."""
+    import torch
+    free = torch.isnan(ref)
+    gap = torch.where(free, mean - old_mean, torch.zeros_like(mean))
+    return gap.square().sum() / free.sum().clamp(min=1)
+
+
+def hop_mix_weight(alg: dict, iteration: int) -> float:
+    """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
+    hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
+    absolute, so a resumed run continues the schedule where it stood."""
+    beta0, span = alg["hop_mix"], alg["hop_mix_iterations"]
+    if not (isinstance(span, (list, tuple)) and len(span) == 2):
+        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
+    start, end = span
+    if isinstance(beta0, bool) or not isinstance(beta0, (int, float)) or not 0.0 <= beta0 <= 1.0:
+        raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
+    if start > end:
+        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")
+    if beta0 == 0.0 or iteration >= end:
+        return 0.0
+    if iteration <= start:
+        return beta0
+    return beta0 * (end - iteration) / (end - start)
+
+
+class HopAids:
+    """Not in the paper: the action mix and the imitation step toward env.hop_ref_actions.
+
+    execute (in collect): where the reference hop is defined, the robots execute (1 - mix)·a + mix·a_ref, a part of
+    the environment for PPO: the buffer keeps the policy's own a_t. imitation_step (in update, hop_bc_coef > 0):
+    a step of its own optimizer 'hop_bc' toward the reference on the teachers' rows; its references are stored in
+    buf.ref_actions during collect.
+    """
+
+    def __init__(self, agent: Agent, alg: dict, step):
+        self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
+        self.imitates = bool(alg["hop_bc_coef"])
+
+    def imitation_params(self, ppo_params: list) -> list:
+        """The imitation step's networks: the PPO step's, or with hop_bc_actor_only the actor θ and std alone, so
+        that θᵗ, and with it the critic's input and the students' target zᵗ, stays with the paper's losses."""
+        return list(self.agent.actor.parameters() if self.alg["hop_bc_actor_only"] else ppo_params)
+
+    def execute(self, env, buf: Rollout, t: int, action: torch.Tensor, mix: float) -> torch.Tensor:
+        """The action the robots execute at step t: `action`, mixed with the reference where it is defined when
+        mix > 0; stores the reference of the state the action is taken in when buf.ref_actions is kept (the
+        imitation step keeps it)."""
+        import torch
+        if self.imitates and buf.ref_actions is None:
+            buf.ref_actions = torch.full(buf.actions.shape, float("nan"), device=action.device)
+        if buf.ref_actions is None and not mix:
+            return action
+        ref = torch.as_tensor(env.hop_ref_actions(), device=action.device).float()
+        if buf.ref_actions is not None:
+            buf.ref_actions[t] = ref
+        return action if not mix else torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
+
+    def imitation_step(self, mb_t: Group) -> dict:
+        """Imitate the reference hop where it is defined, a step of its own optimizer at a fixed rate, so that the KL
+        schedule of the PPO step does not brake it; with hop_bc_anchor, every other entry is held at the rollout's
+        mean (pre-update). Teacher rows only: the teacher sees the riser in its height scan; a student's zˢ does not
+        show the distance to it, and imitating there pulled the actor into the crouch everywhere (every robot fell
+        in 0.4 s). Idle (hop_bc_coef = 0, or no teacher rows): nothing."""
+        if not self.imitates or not len(mb_t):
+            return {}
+        ag, alg, out = self.agent, self.alg, {}
+        mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
+        L_hop_bc = hop_bc_loss(mean, mb_t.ref_actions)
+        L_imitate = L_hop_bc
+        if alg["hop_bc_anchor"]:
+            out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
+            L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
+        self.step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
+        return {"loss_hop_bc": L_hop_bc.item(), **{tag: L.item() for tag, L in out.items()}}

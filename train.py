@@ -33,6 +33,7 @@ import schedule
 from config import ConfigError, apply_overrides, check_output_dir, load_config, upgrade_config
 from env import WheelLeggedEnv
 from metrics import pc_correlation
+from stair_aids import hop_mix_weight
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
 METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
@@ -132,7 +133,7 @@ def resolve_base(args, ckpt=None) -> tuple:
 def check_stage_config(cfg: dict) -> None:
     """One-line ConfigError (or ValueError) for a stage config that would fail later, before any work."""
     dynawm.resolve_variant(cfg["algorithm"])            # names the inconsistent key
-    dynawm.hop_mix_weight(cfg["algorithm"], 0)          # ... and a bad reference-hop mix schedule
+    hop_mix_weight(cfg["algorithm"], 0)                 # ... and a bad reference-hop mix schedule
     limit = cfg["runner"]["max_wall_min"]
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or limit <= 0):
         raise ConfigError(f"runner.max_wall_min must be a positive number of minutes or null, got {limit!r}")
@@ -499,7 +500,7 @@ class Run:
                     bar.set_description(f"{self.variant} {stage}")
                 stats.reset_iteration()
                 t0 = time.perf_counter()
-                mix = dynawm.hop_mix_weight(cfg["algorithm"], it)
+                mix = hop_mix_weight(cfg["algorithm"], it)
                 buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step, mix=mix)
                 t1 = time.perf_counter()
                 try:

@@ -1,4 +1,5 @@
-"""Unit tests of networks.py, dynawm.py and checkpoint.py against numbers worked out by hand (no MuJoCo needed)."""
+"""Unit tests of networks.py, dynawm.py (with stair_aids.py's action mix) and checkpoint.py against numbers worked
+out by hand (no MuJoCo simulation needed: a fake env)."""
 import glob
 import math
 import os
@@ -11,6 +12,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import checkpoint as C  # noqa: E402
 import dynawm as D  # noqa: E402
+import stair_aids as SA  # noqa: E402
 from config import load_config  # noqa: E402
 from networks import RunningNorm, WorldModel, DenseLNSwishBlock, PlainResBlock  # noqa: E402
 
@@ -406,8 +408,8 @@ def test_shipped_checkpoints_load():
 def test_hop_bc_loss_by_hand_and_its_pull_on_the_actor():
     mean = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
     ref = torch.tensor([[float("nan"), 1.0], [float("nan"), 6.0]])
-    assert D.hop_bc_loss(mean, ref).item() == pytest.approx(((2 - 1) ** 2 + (4 - 6) ** 2) / 2)
-    assert D.hop_bc_loss(mean, torch.full_like(mean, float("nan"))).item() == 0.0
+    assert SA.hop_bc_loss(mean, ref).item() == pytest.approx(((2 - 1) ** 2 + (4 - 6) ** 2) / 2)
+    assert SA.hop_bc_loss(mean, torch.full_like(mean, float("nan"))).item() == 0.0
     # off by default: no reference is stored or logged
     cfg, ag, tr = make(8)
     buf = _rollout(tr, FakeEnv())
@@ -442,8 +444,8 @@ def test_hop_anchor_loss_by_hand_and_it_keeps_the_rest_of_the_policy():
     nan = float("nan")
     ref = torch.tensor([[nan, 1.0, nan], [nan, nan, nan]])
     # every entry but the reference's (row 0, column 1): (1^2 + 5^2 + 2^2 + 3^2 + 6^2) / 5
-    assert D.hop_anchor_loss(mean, ref, old).item() == pytest.approx((1 + 25 + 4 + 9 + 36) / 5)
-    assert D.hop_anchor_loss(mean, torch.ones_like(mean), old).item() == 0.0
+    assert SA.hop_anchor_loss(mean, ref, old).item() == pytest.approx((1 + 25 + 4 + 9 + 36) / 5)
+    assert SA.hop_anchor_loss(mean, torch.ones_like(mean), old).item() == 0.0
     # in the update (same seed and rollout): the imitation moves robot 3's first mean action toward 2.0 with or
     # without the anchor, against the same update without imitation (coefficient 0); with the anchor, the other
     # teachers' mean actions end closer to the rollout's own (buf.mean) than without it. (When written: pulled 0.136
@@ -470,17 +472,18 @@ def test_hop_anchor_loss_by_hand_and_it_keeps_the_rest_of_the_policy():
 def test_hop_mix_schedule_by_hand():
     alg = {"hop_mix": 0.8, "hop_mix_iterations": [100, 300]}
     # 0.8 up to 100, then linearly to 0 at 300: 0.8 * (300 - 250) / 200 = 0.2 at 250
-    assert [D.hop_mix_weight(alg, i) for i in (1, 100, 200, 250, 300, 400)] == pytest.approx([0.8, 0.8, 0.4, 0.2, 0, 0])
-    assert D.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [50, 50]}, 49) == 0.5     # a step at 50
-    assert D.hop_mix_weight({"hop_mix": 0.0, "hop_mix_iterations": [0, 0]}, 1) == 0.0        # the paper
+    got = [SA.hop_mix_weight(alg, i) for i in (1, 100, 200, 250, 300, 400)]
+    assert got == pytest.approx([0.8, 0.8, 0.4, 0.2, 0, 0])
+    assert SA.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [50, 50]}, 49) == 0.5     # a step at 50
+    assert SA.hop_mix_weight({"hop_mix": 0.0, "hop_mix_iterations": [0, 0]}, 1) == 0.0        # the paper
     with pytest.raises(ValueError, match="hop_mix must be in"):
-        D.hop_mix_weight({"hop_mix": 1.5, "hop_mix_iterations": [0, 10]}, 1)
+        SA.hop_mix_weight({"hop_mix": 1.5, "hop_mix_iterations": [0, 10]}, 1)
     with pytest.raises(ValueError, match="hop_mix must be in"):
-        D.hop_mix_weight({"hop_mix": "half", "hop_mix_iterations": [0, 10]}, 1)
+        SA.hop_mix_weight({"hop_mix": "half", "hop_mix_iterations": [0, 10]}, 1)
     with pytest.raises(ValueError, match=r"must be \[start, end\], got 5"):
-        D.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": 5}, 1)
+        SA.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": 5}, 1)
     with pytest.raises(ValueError, match="start <= end"):
-        D.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [10, 0]}, 1)
+        SA.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [10, 0]}, 1)
 
 
 def test_collect_executes_the_mixed_action_and_stores_the_policys_own():
