@@ -381,7 +381,7 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
 # docs/experiments.md; the others 600
-SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "dynawm-hop-block.pt": 2900, "cts-hop.pt": 3100}
+SHIPPED_ITERATION = {"dynawm-hop.pt": 3100, "cts-hop.pt": 3100}
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -408,7 +408,7 @@ def test_shipped_checkpoint_is_slim_and_its_policy_balances(name):
 def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
     # the shipped teacher alone stops at a 12 cm box riser (docs/experiments.md); with the reference hop its two robots
     # (noise off: alike) land on a tread. Zones below -1 m switch the reference off, and so does β_mix = 0.
-    ckpt = os.path.join(ROOT, "checkpoints", "dynawm.pt")
+    ckpt = os.path.join(ROOT, "checkpoints", "dynawm-paper.pt")
     base = ["evaluate.py", ckpt, "--reference-hop", "--agents", "2", "--risers", "0.12", "--set", "env.sim.nthread=1"]
     rows = {}
     for name, extra in (("on", ["--hop-mix", "0,1"]), ("off", ["--set", "env.rewards.hop_ref_zones=[-1.0,-1.0,-1.0]"])):
@@ -436,7 +436,7 @@ def test_reference_hop_climbs_where_the_teacher_alone_stalls(tmp_path):
 
 def test_shipped_hop_teacher_climbs_a_12cm_box_flight_alone(tmp_path):
     # docs/experiments.md, the anneal: the teacher of dynawm-hop.pt, with no reference (β_mix = 0),
-    # reaches the top of a 12 cm flight of 6 box steps, where the teacher of dynawm.pt stalls (test above)
+    # reaches the top of a 12 cm flight of 6 box steps, where the teacher of dynawm-paper.pt stalls (test above)
     ckpt = os.path.join(ROOT, "checkpoints", "dynawm-hop.pt")
     r = _run(["evaluate.py", ckpt, "--reference-hop", "--hop-mix", "0", "--agents", "2", "--risers", "0.12",
               "--set", "env.sim.nthread=1", "--out", str(tmp_path)])
@@ -473,20 +473,24 @@ def shipped_one_thread(name):
     return agent, ckpt, {**cfg["env"], "sim": {**cfg["env"]["sim"], "nthread": 1}}
 
 
-@pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
+# the shipped policies whose students climb (docs/experiments.md)
+CLIMBERS = ["dynawm-hop.pt"]
+
+
+@pytest.mark.parametrize("name", CLIMBERS)
 def test_shipped_hop_student_climbs_the_table_ii_flights(name):
     # docs/experiments.md, the student: the deployed students of the hop policies (blind: encoder on 5 steps of
     # proprioception) climb 12 and 16 cm flights of 10 box steps on 32 cm treads, as Table II counts success;
-    # dynawm.pt's student reaches no 12 cm flight (docs/experiments.md)
+    # dynawm-paper.pt's student reaches no 12 cm flight (docs/experiments.md)
     agent, ckpt, env_cfg = shipped_one_thread(name)
     lanes = [report._lane(0.32, 0.12, 10), report._lane(0.32, 0.16, 10)]
     out = ev.run_stairs(agent, "student", ckpt, env_cfg, lanes, 2, 0.5, 0)
     assert list(out["outcome"]) == [metrics.OUTCOME_SUCCESS] * 4, out["outcome"]
 
 
-@pytest.mark.parametrize("name", ["dynawm-hop.pt", "dynawm-hop-block.pt"])
+@pytest.mark.parametrize("name", CLIMBERS)
 def test_shipped_hop_students_keep_their_feet_on_flat_ground(name):
-    # docs/choices.md: under their training commands (forward, heading 0) the students of both hop policies
+    # docs/choices.md: under their training commands (forward, heading 0) the students of the climbers
     # drive 20 s on flat ground without a fall (8 robots, noise off); while the flat map ended 9 m out, 6 of
     # dynawm-hop.pt's 8 robots drove off its edge and counted as falls
     agent, ckpt, env_cfg = shipped_one_thread(name)
