@@ -242,17 +242,16 @@ schedules:
         - env.terrain.mode=stairs
         - >-
           env.terrain.stairs.lanes=[
-          {tread: 0.32, riser: 0.04, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.06, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
           {tread: 0.32, riser: 0.08, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
+          {tread: 0.32, riser: 0.10, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
           {tread: 0.32, riser: 0.12, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
           {tread: 0.32, riser: 0.14, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
-          {tread: 0.32, riser: 0.16, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
-          {tread: 0.32, riser: 0.18, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
-          {tread: 0.32, riser: 0.20, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0}]
+          {tread: 0.32, riser: 0.16, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0}]
         - env.terrain.stairs.landing=6.0
         - env.terrain.stairs.lane_lin_vel_x=[0.3, 0.6]    # m/s, forward up the lanes
         - env.terrain.stairs.lane_heading=[0.0, 0.0]      # rad, facing the stairs
-        - env.terrain.stairs.flat_field_columns=2         # 2 of 9 columns drive Table IV's full commands on flat ground
+        - env.terrain.stairs.flat_field_columns=2         # 2 of 8 columns drive Table IV's full commands on flat ground
         - env.terrain.stairs.flat_field_size=16.0         # m
         - env.episode_length_s=12.0
         - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
