@@ -236,7 +236,7 @@ schedules:
       new_env: false
       set: []
     - name: ride              # box-stair lanes beside a flat field; on the lanes the robot executes the reference
-      until: 1300             # hop (action mix β_mix = 1, algorithm.hop_mix), paid for the metres it climbs
+      until: 1600             # hop (action mix β_mix = 1, algorithm.hop_mix), paid for the metres it climbs
       new_env: true
       set:
         - env.terrain.mode=stairs
@@ -261,12 +261,12 @@ schedules:
         - env.termination.stall_time_s=3.0                # s: standing before a riser ends the episode ...
         - env.rewards.scales.stall=-1500.0                # ... at the cost of a fall
         - algorithm.hop_mix=1.0
-        - algorithm.hop_mix_iterations=[1300, 1800]       # β_mix 1 to iteration 1300, then linearly 0 at 1800
+        - algorithm.hop_mix_iterations=[1600, 2100]       # β_mix 1 to iteration 1600, then linearly 0 at 2100
     - name: anneal            # β_mix 1 -> 0 (set above): the policy takes the hop over from the reference
-      until: 1800
+      until: 2100
       new_env: false
       set: []
     - name: climb             # the same lanes and field without the mix: the student learns the hop blind
-      until: 2600
+      until: 2900
       new_env: false
       set: []
