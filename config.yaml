@@ -240,7 +240,7 @@ schedules:
       new_env: true
       set:
         - env.terrain.mode=stairs
-        - >-
+        - &stairs_lanes >-
           env.terrain.stairs.lanes=[
           {tread: 0.32, riser: 0.06, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
           {tread: 0.32, riser: 0.08, num_steps: 8, riser_noise: 0.0, tread_noise: 0.0, lip: 0.0},
@@ -270,3 +270,33 @@ schedules:
       until: 2900
       new_env: false
       set: []
+  stairs-boxmix:              # a candidate for `stairs`: its stages plus the hand-staged recipe's box-mix stage on the
+                              # curriculum grid, at the hand-staged boundaries (docs/experiments.md#stairs-schedule)
+    - {name: walk, until: 600, new_env: false, set: []}
+    - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
+      until: 1100
+      new_env: true
+      set:
+        - env.terrain.stairs_geometry=boxes
+        - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
+        - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad
+        - env.rewards.scales.stairs_hop_ref=10.0
+        - env.termination.stall_time_s=3.0                # s
+        - env.rewards.scales.stall=-1500.0
+        - algorithm.hop_mix=1.0
+        - algorithm.hop_mix_iterations=[1350, 1850]       # β_mix 1 to iteration 1350, then linearly 0 at 1850
+    - name: ride              # `stairs`'s lanes and flat field, still under the full mix, paid for the climb
+      until: 1350
+      new_env: true
+      set:
+        - env.terrain.mode=stairs
+        - *stairs_lanes
+        - env.terrain.stairs.landing=6.0
+        - env.terrain.stairs.lane_lin_vel_x=[0.3, 0.6]    # m/s
+        - env.terrain.stairs.lane_heading=[0.0, 0.0]      # rad
+        - env.terrain.stairs.flat_field_columns=2
+        - env.terrain.stairs.flat_field_size=16.0         # m
+        - env.episode_length_s=12.0
+        - env.rewards.scales.stairs_climb=100.0           # per metre
+    - {name: anneal, until: 1850, new_env: false, set: []}
+    - {name: climb, until: 3100, new_env: false, set: []}

@@ -136,7 +136,7 @@ def test_malformed_schedule_is_one_line_before_any_work(tmp_path, capsys, stages
 def test_unknown_schedule_in_a_subprocess_is_one_line(tmp_path):
     proc = run(write_config(tmp_path), "--run-dir", str(tmp_path / "r"), schedule="nope")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'tiny'])"]
+        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'tiny'])"]
 
 
 def test_shipped_schedules_resolve_and_stage_lookup():
@@ -154,3 +154,9 @@ def test_shipped_schedules_resolve_and_stage_lookup():
     paper = train.resolve_config(train.parse_args(["--schedule", "paper"]))
     assert paper["algorithm"]["hop_mix"] == 0.0 and paper["env"]["rewards"]["scales"]["stairs_climb"] == 0.0
     assert [schedule.stage_index(stages, i) for i in (0, 1, 400, 401, 2300, 5000)] == [0, 0, 0, 1, 3, 3]
+    # the candidate: `stairs` plus the box-mix stage on the curriculum grid, the lanes from `stairs` (a YAML alias)
+    box, box_cfg, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-boxmix"])))
+    assert [(s["name"], s["until"]) for s in box] == [("walk", 600), ("mix", 1100), ("ride", 1350), ("anneal", 1850),
+                                                       ("climb", 3100)]
+    assert box_cfg[1]["env"]["terrain"]["mode"] == "curriculum" and box_cfg[1]["algorithm"]["hop_mix"] == 1.0
+    assert box_cfg[2]["env"]["terrain"]["stairs"]["lanes"] == configs[1]["env"]["terrain"]["stairs"]["lanes"]
