@@ -223,7 +223,8 @@ def upgrade_config(cfg: dict) -> tuple:
         for k, v in ref.items():
             if k not in have:
                 yield prefix + k
-            elif isinstance(v, dict) and isinstance(have[k], dict) and k != "profiles":
+            # profiles and schedules are named entries: a config has those of its version, not every later one
+            elif isinstance(v, dict) and isinstance(have[k], dict) and k not in ("profiles", "schedules"):
                 yield from missing(v, have[k], f"{prefix}{k}.")
     gaps = list(missing(reference, cfg, ""))
     if gaps:
