@@ -54,7 +54,7 @@ NULLABLE = {"runner.iterations": int, "runner.max_wall_min": float, "runner.sche
 _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None), (0.0, None, True, None), \
     (1, None, True, None)
 BOUNDS = {
-    **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix")},
+    **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "hop_bc_coef", "hop_bc_anchor",
                                            "student_epochs", "lr_ppo", "lr_wm", "lr_student", "lr_hop_bc")},
@@ -194,6 +194,7 @@ LEGACY_VALUES = {
     "algorithm.hop_bc_actor_only": False,     # imitation trained θᵗ and θ
     "algorithm.hop_mix": 0.0,                 # no reference-hop action mix
     "algorithm.hop_mix_iterations": CURRENT,  # unused when hop_mix is 0
+    "algorithm.hop_mix_gate": 0.0,            # a linear anneal
     "env.terrain.stairs.flat_field_columns": 0,   # no flat field beside the lanes
     "env.terrain.stairs.flat_field_size": CURRENT,
     "env.terrain.stairs.lane_lin_vel_x": None,    # the lanes drove env.commands

@@ -171,6 +171,8 @@ algorithm:
   hop_mix: 0.0                # not in the paper (0 = the paper): β_mix, where the reference hop is defined a robot
                               # executes (1 - β_mix)·a + β_mix·a_ref (stair_aids.hop_mix_weight; docs/choices.md)
   hop_mix_iterations: [0, 0]  # absolute iterations: β_mix = hop_mix up to the first, linearly 0 at the second
+  hop_mix_gate: 0.0           # not in the paper (0 = no gate): the anneal advances only while the running climb is at
+                              # least this fraction of its best since the anneal began (stair_aids.HopMixAnneal)
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]
@@ -238,7 +240,7 @@ schedules:
     - name: ride              # box-stair lanes beside a flat field; on the lanes the robot executes the reference
       until: 1600             # hop (action mix β_mix = 1, algorithm.hop_mix), paid for the metres it climbs
       new_env: true
-      set:
+      set: &stairs_ride
         - env.terrain.mode=stairs
         - &stairs_lanes >-
           env.terrain.stairs.lanes=[
@@ -300,3 +302,14 @@ schedules:
         - env.rewards.scales.stairs_climb=100.0           # per metre
     - {name: anneal, until: 1850, new_env: false, set: []}
     - {name: climb, until: 3100, new_env: false, set: []}
+  stairs-gated:               # a candidate for `stairs`: its walk and ride, a shorter ride, and an anneal that holds
+                              # β_mix while the climb falls (algorithm.hop_mix_gate; docs/experiments.md#stairs-schedule)
+    - {name: walk, until: 400, new_env: false, set: []}
+    - {name: ride, until: 1200, new_env: true, set: *stairs_ride}
+    - name: anneal            # β_mix 1 -> 0 over at least 300 iterations, held while the running stairs_climbed is
+      until: 1700             # below 0.9 of its best since 1200 (it goes on into `climb` if not yet 0 by 1700)
+      new_env: false
+      set:
+        - algorithm.hop_mix_iterations=[1200, 1500]
+        - algorithm.hop_mix_gate=0.9
+    - {name: climb, until: 2600, new_env: false, set: []}

@@ -33,7 +33,7 @@ import schedule
 from config import ConfigError, apply_overrides, check_output_dir, load_config, upgrade_config
 from env import WheelLeggedEnv
 from metrics import pc_correlation
-from stair_aids import hop_mix_weight
+from stair_aids import HopMixAnneal, hop_mix_weight
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
 METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
@@ -388,6 +388,7 @@ class Run:
         self.variant, self.device = dynawm.variant_name(cfg), device
         self.stats = EpisodeStats(env.num_envs, self.trainer.is_student.cpu().numpy())
         self.start, self.wall_offset, self.t_start = 0, 0.0, time.time()
+        self.anneal = HopMixAnneal()                    # β_mix's gated anneal (stair aids; idle in the paper)
         if ckpt is not None:
             checkpoint.check_layouts(ckpt, env)
             if args.new_student and not self.agent.has_student_group:
@@ -400,6 +401,10 @@ class Run:
             set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
+            if "hop_mix_anneal" in ckpt:
+                self.anneal.load_state_dict(ckpt["hop_mix_anneal"])
+            else:                                       # older checkpoints annealed linearly to here
+                self.anneal.progress = max(0, self.start - cfg["algorithm"]["hop_mix_iterations"][0])
             if args.new_env:
                 self.obs = env.reset()
             else:
@@ -433,7 +438,7 @@ class Run:
                                         rng=rng_state(),
                                         env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
         ck.update(wall_s=self.wall_s(), base_config=self.base, overrides=self.overrides,
-                  stage=self.stages[self.k]["name"])
+                  stage=self.stages[self.k]["name"], hop_mix_anneal=self.anneal.state_dict())
         last = os.path.join(self.ckpt_dir, "last.pt")
         checkpoint.save_checkpoint(last, ck)
         if periodic:
@@ -500,7 +505,7 @@ class Run:
                     bar.set_description(f"{self.variant} {stage}")
                 stats.reset_iteration()
                 t0 = time.perf_counter()
-                mix = hop_mix_weight(cfg["algorithm"], it)
+                mix = self.anneal.weight(cfg["algorithm"], it)
                 buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step, mix=mix)
                 t1 = time.perf_counter()
                 try:
@@ -517,6 +522,7 @@ class Run:
                        "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(env.terrain_level_by_type()), **losses}
                 if cfg["algorithm"]["hop_mix"]:
                     row["hop_mix"] = mix
+                self.anneal.observe(row.get("stairs_climbed"))
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
                 self.log.write(row)

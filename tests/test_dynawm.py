@@ -486,6 +486,40 @@ def test_hop_mix_schedule_by_hand():
         SA.hop_mix_weight({"hop_mix": 0.5, "hop_mix_iterations": [10, 0]}, 1)
 
 
+def test_gated_hop_mix_anneal_by_hand(monkeypatch):
+    ungated = SA.HopMixAnneal()
+    alg = {"hop_mix": 0.8, "hop_mix_iterations": [100, 300], "hop_mix_gate": 0.0}
+    assert [ungated.weight(alg, i) for i in (1, 100, 250, 400)] == [SA.hop_mix_weight(alg, i) for i in (1, 100, 250, 400)]
+
+    monkeypatch.setattr(SA.HopMixAnneal, "EMA", 1.0)          # no smoothing: the running climb is the last one
+    alg = {"hop_mix": 1.0, "hop_mix_iterations": [2, 6], "hop_mix_gate": 0.9}
+    a, got = SA.HopMixAnneal(), []
+    # the climbs observed after iterations 1..7; from iteration 3 the anneal advances only while the climb before
+    # the iteration is >= 0.9 x the best before it since 3
+    for it, climb in zip(range(1, 8), (0.5, 0.6, 0.5, 0.55, 0.7, 0.1, "")):
+        got.append(a.weight(alg, it))
+        a.observe(climb)
+        if it == 4:
+            saved = a.state_dict()
+    # 1, 2: before the anneal; 3: 0.6 (best 0.6) open -> 0.75; 4: 0.5 < 0.54 held; 5: 0.55 open -> 0.5;
+    # 6: 0.7 (best 0.7) open -> 0.25; 7: 0.1 < 0.63 held; the quarter steps are (6 - 2) iterations of anneal
+    assert got == pytest.approx([1.0, 1.0, 0.75, 0.75, 0.5, 0.25, 0.25])
+    assert a.state_dict() == {"progress": 3, "ema": 0.1, "best": 0.7}     # "" (no lane episode) changed nothing
+    b = SA.HopMixAnneal()
+    b.load_state_dict(saved)                                  # resumed after iteration 4: the same from 5 on
+    again = []
+    for it, climb in zip(range(5, 8), (0.7, 0.1, "")):
+        again.append(b.weight(alg, it))
+        b.observe(climb)
+    assert again == pytest.approx(got[4:])
+
+    monkeypatch.setattr(SA.HopMixAnneal, "EMA", 0.05)
+    c = SA.HopMixAnneal()
+    c.observe(0.4)
+    c.observe(0.6)
+    assert c.ema == pytest.approx(0.95 * 0.4 + 0.05 * 0.6)
+
+
 def test_collect_executes_the_mixed_action_and_stores_the_policys_own():
     class RecordingEnv(FakeEnv):
         def step(self, actions):

@@ -74,6 +74,7 @@ def test_stages_apply_at_boundaries_and_resume_equals_uninterrupted(tmp_path):
     assert [ck["config"]["algorithm"]["entropy_coef"] for ck in (a, b, c)] == [0.02, 0.03, 0.03]
     assert [ck["config"]["env"]["rewards"]["scales"]["orientation"] for ck in (a, b, c)] == [-10.0, -5.0, -5.0]
     assert [ck["config"]["env"]["terrain"]["mode"] for ck in (a, b, c)] == ["flat", "flat", "stairs"]
+    assert all(ck["hop_mix_anneal"] == {"progress": 0, "ema": None, "best": None} for ck in (a, b, c))  # no mix here
     assert all(ck["config"]["algorithm"]["num_steps"] == 8 for ck in (a, b, c))
     # b carried the robots over (the episode clocks ran on from a), c rebuilt the terrain and reset them all
     steps_a, steps_b, steps_c = (ck["env_state"]["env"]["episode_step"] for ck in (a, b, c))
@@ -136,7 +137,7 @@ def test_malformed_schedule_is_one_line_before_any_work(tmp_path, capsys, stages
 def test_unknown_schedule_in_a_subprocess_is_one_line(tmp_path):
     proc = run(write_config(tmp_path), "--run-dir", str(tmp_path / "r"), schedule="nope")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'tiny'])"]
+        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'stairs-gated', 'tiny'])"]
 
 
 def test_shipped_schedules_resolve_and_stage_lookup():
@@ -160,3 +161,9 @@ def test_shipped_schedules_resolve_and_stage_lookup():
                                                        ("climb", 3100)]
     assert box_cfg[1]["env"]["terrain"]["mode"] == "curriculum" and box_cfg[1]["algorithm"]["hop_mix"] == 1.0
     assert box_cfg[2]["env"]["terrain"]["stairs"]["lanes"] == configs[1]["env"]["terrain"]["stairs"]["lanes"]
+    # the gated candidate: `stairs`' ride to 1200 (the stage list is an alias), then the gated anneal from 1200
+    gated, gated_cfg, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-gated"])))
+    assert [(s["name"], s["until"]) for s in gated] == [("walk", 400), ("ride", 1200), ("anneal", 1700), ("climb", 2600)]
+    assert gated[1]["set"] == stages[1]["set"] and gated_cfg[1]["algorithm"]["hop_mix_gate"] == 0.0
+    assert [(c["algorithm"]["hop_mix_iterations"], c["algorithm"]["hop_mix_gate"]) for c in gated_cfg[2:]] == \
+        [([1200, 1500], 0.9)] * 2
