@@ -427,7 +427,7 @@ class Run:
         self.log = MetricsLog(self.metrics_path, fields, self.start)
 
     def wall_s(self) -> float:
-        """Training wall time in s, summed over this run's sessions (resumes included)."""
+        """Training wall time in s, summed over the processes of this run (its resumes)."""
         return round(self.wall_offset + time.time() - self.t_start, 2)
 
     def save(self, iteration: int, periodic: bool) -> dict:
