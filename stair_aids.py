@@ -257,10 +257,10 @@ def hop_mix_weight(alg: dict, iteration: int) -> float:
 class HopMixAnneal:
     """Not in the paper: β_mix through training, with an optional gate on the climb (algorithm.hop_mix_gate).
 
-    Ungated (hop_mix_gate = 0): hop_mix_weight of the iteration. Gated: the anneal from hop_mix_iterations[0]
-    advances by one iteration only in iterations whose running climb is at least hop_mix_gate times the best
-    running climb since the anneal began, and holds β_mix otherwise, so that the policy takes the hop over at the
-    pace it can (docs/experiments.md#stairs-schedule: a linear anneal lost the hop). The running climb is an EMA of
+    Ungated (hop_mix_gate = 0): hop_mix_weight of the iteration. Gated: after hop_mix_iterations[0], an iteration
+    whose running climb is below hop_mix_gate times the best running climb since then holds β_mix (it is `held`,
+    and the anneal goes on one iteration later), so that the policy takes the hop over at the pace it can
+    (docs/experiments.md#stairs-schedule: a linear anneal lost the hop). The running climb is an EMA of
     metrics.csv's stairs_climbed (the fraction of its flight a lane robot passed, per ended episode). Its state
     (state_dict) goes into the checkpoint, so that a resumed run gates as an uninterrupted one.
     """
@@ -268,20 +268,18 @@ class HopMixAnneal:
     EMA = 0.05                          # weight of one iteration's stairs_climbed: a mean over about 20 iterations
 
     def __init__(self):
-        self.progress = 0               # anneal iterations done (gated)
+        self.held = 0                   # iterations the gate held β_mix
         self.ema = None                 # running stairs_climbed (None before any lane episode ended)
         self.best = None                # its best since the anneal began
 
     def weight(self, alg: dict, iteration: int) -> float:
-        """β_mix for `iteration`; call once per iteration, in order (gated, it advances the anneal)."""
+        """β_mix for `iteration`; call once per iteration, in order (gated, it may hold the anneal)."""
         gate, start = alg["hop_mix_gate"], alg["hop_mix_iterations"][0]      # gate in [0, 1]: config.BOUNDS
-        if not gate or iteration <= start:
-            return hop_mix_weight(alg, iteration)
-        if self.ema is not None:
+        if gate and iteration > start and self.ema is not None:
             self.best = self.ema if self.best is None else max(self.best, self.ema)
-        if self.ema is None or self.ema >= gate * self.best:
-            self.progress += 1
-        return hop_mix_weight(alg, start + self.progress)
+            if self.ema < gate * self.best:
+                self.held += 1
+        return hop_mix_weight(alg, iteration - self.held)
 
     def observe(self, stairs_climbed) -> None:
         """Take an iteration's stairs_climbed ('' or None when no lane episode ended: no change)."""
@@ -291,10 +289,10 @@ class HopMixAnneal:
         self.ema = x if self.ema is None else (1 - self.EMA) * self.ema + self.EMA * x
 
     def state_dict(self) -> dict:
-        return {"progress": self.progress, "ema": self.ema, "best": self.best}
+        return {"held": self.held, "ema": self.ema, "best": self.best}
 
     def load_state_dict(self, state: dict) -> None:
-        self.progress, self.ema, self.best = int(state["progress"]), state["ema"], state["best"]
+        self.held, self.ema, self.best = int(state["held"]), state["ema"], state["best"]
 
 
 class HopAids:

@@ -401,10 +401,8 @@ class Run:
             set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
-            if "hop_mix_anneal" in ckpt:
+            if "hop_mix_anneal" in ckpt:                # older checkpoints annealed linearly: nothing held
                 self.anneal.load_state_dict(ckpt["hop_mix_anneal"])
-            else:                                       # older checkpoints annealed linearly to here
-                self.anneal.progress = max(0, self.start - cfg["algorithm"]["hop_mix_iterations"][0])
             if args.new_env:
                 self.obs = env.reset()
             else:

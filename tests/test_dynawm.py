@@ -504,7 +504,7 @@ def test_gated_hop_mix_anneal_by_hand(monkeypatch):
     # 1, 2: before the anneal; 3: 0.6 (best 0.6) open -> 0.75; 4: 0.5 < 0.54 held; 5: 0.55 open -> 0.5;
     # 6: 0.7 (best 0.7) open -> 0.25; 7: 0.1 < 0.63 held; the quarter steps are (6 - 2) iterations of anneal
     assert got == pytest.approx([1.0, 1.0, 0.75, 0.75, 0.5, 0.25, 0.25])
-    assert a.state_dict() == {"progress": 3, "ema": 0.1, "best": 0.7}     # "" (no lane episode) changed nothing
+    assert a.state_dict() == {"held": 2, "ema": 0.1, "best": 0.7}     # "" (no lane episode) changed nothing
     b = SA.HopMixAnneal()
     b.load_state_dict(saved)                                  # resumed after iteration 4: the same from 5 on
     again = []

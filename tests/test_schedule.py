@@ -74,7 +74,7 @@ def test_stages_apply_at_boundaries_and_resume_equals_uninterrupted(tmp_path):
     assert [ck["config"]["algorithm"]["entropy_coef"] for ck in (a, b, c)] == [0.02, 0.03, 0.03]
     assert [ck["config"]["env"]["rewards"]["scales"]["orientation"] for ck in (a, b, c)] == [-10.0, -5.0, -5.0]
     assert [ck["config"]["env"]["terrain"]["mode"] for ck in (a, b, c)] == ["flat", "flat", "stairs"]
-    assert all(ck["hop_mix_anneal"] == {"progress": 0, "ema": None, "best": None} for ck in (a, b, c))  # no mix here
+    assert all(ck["hop_mix_anneal"] == {"held": 0, "ema": None, "best": None} for ck in (a, b, c))  # no mix here
     assert all(ck["config"]["algorithm"]["num_steps"] == 8 for ck in (a, b, c))
     # b carried the robots over (the episode clocks ran on from a), c rebuilt the terrain and reset them all
     steps_a, steps_b, steps_c = (ck["env_state"]["env"]["episode_step"] for ck in (a, b, c))
