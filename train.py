@@ -70,7 +70,8 @@ def parse_args(argv):
     p.add_argument("--seed", type=int, help="runner.seed")
     p.add_argument("--device", help="cpu | cuda | auto (runner.device)")
     p.add_argument("--run-dir", help="run folder (default: runs/<YYYYmmdd-HHMMSS>-<variant>)")
-    p.add_argument("--resume", metavar="CKPT", help="continue from a full checkpoint")
+    p.add_argument("--resume", metavar="CKPT", help="continue from a full checkpoint (a slim one: with --new-env only, "
+                                                "fresh optimizers)")
     p.add_argument("--new-env", action="store_true",
                    help="with --resume: continue networks, optimizers and iteration count on a freshly built and "
                         "reset environment (e.g. after --set env.terrain...), instead of restoring its state")
@@ -363,8 +364,10 @@ class Run:
         if args.new_student and not args.new_env:   # a new history length cannot take the saved robot histories
             raise ConfigError("--new-student needs --resume and --new-env")
         ckpt = checkpoint.read_checkpoint(args.resume) if args.resume else None
-        if ckpt is not None and "optimizer" not in ckpt:
-            raise ValueError(f"{args.resume} is a slim checkpoint (no optimizer/env state); resume needs a full one")
+        slim = ckpt is not None and "optimizer" not in ckpt
+        if slim and not args.new_env:
+            raise ConfigError(f"{args.resume} is a slim checkpoint (no optimizer, RNG or env state): it continues "
+                              "only with --new-env, as a fine-tune with fresh optimizers")
         self.base, self.overrides = resolve_base(args, ckpt)
         self.stages, self.configs, self.total = resolve_schedule(self.base, self.overrides)
         self.k = schedule.stage_index(self.stages, ckpt["iteration"] if ckpt else 0)
@@ -395,10 +398,11 @@ class Run:
                 raise ConfigError(f"--new-student: method {self.agent.method} has no distilled student")
             fresh = checkpoint.STUDENT_NETWORKS if args.new_student else ()
             checkpoint.load_networks(self.agent, ckpt, skip=fresh)
-            # Adam moments of the old θˢ, ξ do not fit new ones
-            restore_optimizers(self.trainer, ckpt["optimizer"], upgrade_config(ckpt["config"])[0]["algorithm"],
-                               skip=("student",) if args.new_student else ())
-            set_rng_state(ckpt["rng"])
+            if not slim:                                # a slim one fine-tunes: fresh Adam moments, the seed's RNG
+                # Adam moments of the old θˢ, ξ do not fit new ones
+                restore_optimizers(self.trainer, ckpt["optimizer"], upgrade_config(ckpt["config"])[0]["algorithm"],
+                                   skip=("student",) if args.new_student else ())
+                set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
             if "hop_mix_anneal" in ckpt:                # older checkpoints annealed linearly: nothing held

@@ -308,6 +308,29 @@ def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys)
         assert max((after["model"][net][k] - v).abs().max() for k, v in before["model"][net].items()) < 0.05, net
 
 
+def test_slim_checkpoint_fine_tunes_with_new_env_and_fresh_optimizers(tmp_path, capsys):
+    last, before, e = two_iterations(tmp_path, capsys)
+    slim = str(tmp_path / "slim.pt")
+    checkpoint.main(["--slim", last, slim])
+    capsys.readouterr()
+    # no saved robot states or Adam moments: a plain resume is refused in one line naming --new-env
+    assert main_in_process("--resume", slim, "--iterations", "3", "--run-dir", e) == 2
+    err = capsys.readouterr().err.strip()
+    assert "slim checkpoint" in err and "--new-env" in err and len(err.splitlines()) == 1, err
+    assert not os.path.exists(e)
+    assert main_in_process("--resume", slim, "--new-env", "--iterations", "3", "--run-dir", e) == 0
+    after = torch.load(os.path.join(e, "checkpoints", "last.pt"), weights_only=True)
+    assert after["iteration"] == 3
+    for k in after["optimizer"]:                                    # every Adam afresh: one update's steps
+        if after["optimizer"][k]["state"]:
+            assert float(after["optimizer"][k]["state"][0]["step"]) == 2 * 2, k
+    # the networks continue (4 Adam steps of |Δ| ≤ lr each), not re-drawn; the normalizers keep counting
+    for net in ("teacher_encoder", "student_encoder", "actor", "critic", "world_model"):
+        assert max((after["model"][net][k] - v).abs().max() for k, v in before["model"][net].items()) < 0.05, net
+    count = lambda ck: float(next(v for k, v in ck["model"]["obs_norm"].items() if "count" in k))
+    assert count(after) > count(before)
+
+
 def test_episode_stats_report_the_student_group_apart():
     stats = train.EpisodeStats(4, is_student=[True, False, False, False])
     info = {"episode": {}, "num_unstable": 0, "terrain_level": 0.0}
