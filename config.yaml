@@ -313,3 +313,42 @@ schedules:
         - algorithm.hop_mix_iterations=[1200, 1500]
         - algorithm.hop_mix_gate=0.9
     - {name: climb, until: 2600, new_env: false, set: []}
+  stairs-hop:                 # the hand-staged recipe of checkpoints/dynawm-hop.pt (to 3100) and its field stage
+                              # (dynawm-hop-field.pt, to 3700) as one schedule; not in the paper after `walk`
+                              # (docs/experiments.md#action-mix, #anneal, #student, #flat-and-hop)
+    - {name: walk, until: 600, new_env: false, set: []}
+    - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
+      until: 1100
+      new_env: true
+      set:
+        - env.terrain.stairs_geometry=boxes
+        - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
+        - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad
+        - env.rewards.scales.stairs_hop_ref=10.0
+        - env.termination.stall_time_s=3.0                # s
+        - env.rewards.scales.stall=-1500.0
+        - algorithm.hop_mix=1.0
+        - algorithm.hop_mix_iterations=[1350, 1850]       # β_mix 1 to iteration 1350, then linearly 0 at 1850
+    - name: practice          # every robot on the 6-16 cm lanes, driving forward, paid for the climb
+      until: 1350
+      new_env: true
+      set:
+        - env.terrain.mode=stairs
+        - *stairs_lanes
+        - env.terrain.stairs.landing=6.0
+        - env.commands.lin_vel_x=[0.3, 0.6]               # m/s
+        - env.commands.heading=[0.0, 0.0]                 # rad
+        - env.episode_length_s=12.0
+        - env.rewards.scales.stairs_climb=100.0           # per metre
+    - {name: anneal, until: 1850, new_env: false, set: []}
+    - {name: climb, until: 3100, new_env: false, set: []}
+    - name: field             # 6 of 12 columns drive Table IV's full commands on a flat field beside the lanes
+      until: 3700
+      new_env: true
+      set:
+        - env.commands.lin_vel_x=[-0.6, 0.8]              # m/s
+        - env.commands.heading=[-3.14159, 3.14159]        # rad
+        - env.terrain.stairs.lane_lin_vel_x=[0.3, 0.6]    # m/s, the lanes keep the practice commands
+        - env.terrain.stairs.lane_heading=[0.0, 0.0]      # rad
+        - env.terrain.stairs.flat_field_columns=6
+        - env.terrain.stairs.flat_field_size=16.0         # m
