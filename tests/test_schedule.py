@@ -137,7 +137,7 @@ def test_malformed_schedule_is_one_line_before_any_work(tmp_path, capsys, stages
 def test_unknown_schedule_in_a_subprocess_is_one_line(tmp_path):
     proc = run(write_config(tmp_path), "--run-dir", str(tmp_path / "r"), schedule="nope")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'stairs-gated', 'tiny'])"]
+        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'stairs-gated', 'stairs-hop', 'tiny'])"]
 
 
 def test_shipped_schedules_resolve_and_stage_lookup():
@@ -167,3 +167,30 @@ def test_shipped_schedules_resolve_and_stage_lookup():
     assert gated[1]["set"] == stages[1]["set"] and gated_cfg[1]["algorithm"]["hop_mix_gate"] == 0.0
     assert [(c["algorithm"]["hop_mix_iterations"], c["algorithm"]["hop_mix_gate"]) for c in gated_cfg[2:]] == \
         [([1200, 1500], 0.9)] * 2
+
+
+def _leaves(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+    return out
+
+
+@pytest.mark.parametrize("stage,shipped", [("climb", "dynawm-hop.pt"), ("field", "dynawm-hop-field.pt")])
+def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(stage, shipped):
+    """The schedule is the recipe the shipped hop checkpoints were trained with by hand (--resume --new-env --set
+    per stage): its stage's config equals the one each file carries in every key but the run's own (the seed,
+    the threads, the iteration count and the schedule name)."""
+    import config as C
+    stages, configs, total = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-hop"])))
+    assert [(s["name"], s["until"], s["new_env"]) for s in stages] == [
+        ("walk", 600, False), ("mix", 1100, True), ("practice", 1350, True), ("anneal", 1850, False),
+        ("climb", 3100, False), ("field", 3700, True)] and total == 3700
+    ckpt = torch.load(os.path.join(ROOT, "checkpoints", shipped), map_location="cpu", weights_only=False)
+    assert ckpt["iteration"] == next(s["until"] for s in stages if s["name"] == stage)
+    mine = _leaves(configs[[s["name"] for s in stages].index(stage)])
+    theirs = _leaves(C.upgrade_config(ckpt["config"])[0])
+    run_keys = {"runner.seed", "runner.torch_threads", "env.sim.nthread", "runner.iterations", "runner.schedule"}
+    differ = {k for k in set(mine) | set(theirs) if not k.startswith("schedules.") and mine.get(k) != theirs.get(k)}
+    assert differ == run_keys, sorted(differ)
+    assert theirs["runner.seed"] == 3
