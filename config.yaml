@@ -278,7 +278,7 @@ schedules:
     - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
       until: 1100
       new_env: true
-      set:
+      set: &box_mix
         - env.terrain.stairs_geometry=boxes
         - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
         - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad
@@ -320,15 +320,7 @@ schedules:
     - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
       until: 1100
       new_env: true
-      set:
-        - env.terrain.stairs_geometry=boxes
-        - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
-        - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad
-        - env.rewards.scales.stairs_hop_ref=10.0
-        - env.termination.stall_time_s=3.0                # s
-        - env.rewards.scales.stall=-1500.0
-        - algorithm.hop_mix=1.0
-        - algorithm.hop_mix_iterations=[1350, 1850]       # β_mix 1 to iteration 1350, then linearly 0 at 1850
+      set: *box_mix
     - name: practice          # every robot on the 6-16 cm lanes, driving forward, paid for the climb
       until: 1350
       new_env: true

@@ -12,6 +12,7 @@ import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import config as C  # noqa: E402
 import schedule  # noqa: E402
 import train  # noqa: E402
 
@@ -181,7 +182,6 @@ def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(sta
     """The schedule is the recipe the shipped hop checkpoints were trained with by hand (--resume --new-env --set
     per stage): its stage's config equals the one each file carries in every key but the run's own (the seed,
     the threads, the iteration count and the schedule name)."""
-    import config as C
     stages, configs, total = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-hop"])))
     assert [(s["name"], s["until"], s["new_env"]) for s in stages] == [
         ("walk", 600, False), ("mix", 1100, True), ("practice", 1350, True), ("anneal", 1850, False),
