@@ -313,6 +313,22 @@ schedules:
         - algorithm.hop_mix_iterations=[1200, 1500]
         - algorithm.hop_mix_gate=0.9
     - {name: climb, until: 2600, new_env: false, set: []}
+  stairs-lanes:               # a candidate for `stairs`: `stairs-gated` with every robot on the lanes to 2300 (the student
+                              # learns more there), then half of them on the flat field for Table IV's full commands
+    - {name: walk, until: 400, new_env: false, set: []}
+    - name: ride
+      until: 1200
+      new_env: true
+      set: [*stairs_ride, env.terrain.stairs.flat_field_columns=0]
+    - name: anneal
+      until: 1700
+      new_env: false
+      set: ['algorithm.hop_mix_iterations=[1200, 1500]', algorithm.hop_mix_gate=0.9]
+    - {name: climb, until: 2300, new_env: false, set: []}
+    - name: field             # 6 of 12 columns on the flat field (docs/experiments.md#flat-and-hop)
+      until: 2650
+      new_env: true
+      set: [env.terrain.stairs.flat_field_columns=6]
   stairs-hop:                 # the hand-staged recipe of checkpoints/dynawm-hop.pt (to 3100) and its field stage
                               # (dynawm-hop-field.pt, to 3700) as one schedule; not in the paper after `walk`
                               # (docs/experiments.md#action-mix, #anneal, #student, #flat-and-hop)

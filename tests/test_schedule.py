@@ -138,7 +138,7 @@ def test_malformed_schedule_is_one_line_before_any_work(tmp_path, capsys, stages
 def test_unknown_schedule_in_a_subprocess_is_one_line(tmp_path):
     proc = run(write_config(tmp_path), "--run-dir", str(tmp_path / "r"), schedule="nope")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'stairs-gated', 'stairs-hop', 'tiny'])"]
+        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'stairs-gated', 'stairs-hop', 'stairs-lanes', 'tiny'])"]
 
 
 def test_shipped_schedules_resolve_and_stage_lookup():
@@ -168,6 +168,15 @@ def test_shipped_schedules_resolve_and_stage_lookup():
     assert gated[1]["set"] == stages[1]["set"] and gated_cfg[1]["algorithm"]["hop_mix_gate"] == 0.0
     assert [(c["algorithm"]["hop_mix_iterations"], c["algorithm"]["hop_mix_gate"]) for c in gated_cfg[2:]] == \
         [([1200, 1500], 0.9)] * 2
+    # the lanes candidate: `stairs`' ride list spliced in (a YAML alias inside the stage's list), the field shut
+    # until the last stage
+    lanes, lanes_cfg, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-lanes"])))
+    assert [(s["name"], s["until"]) for s in lanes] == [("walk", 400), ("ride", 1200), ("anneal", 1700),
+                                                         ("climb", 2300), ("field", 2650)]
+    assert lanes[1]["set"] == stages[1]["set"] + ["env.terrain.stairs.flat_field_columns=0"]
+    assert [c["env"]["terrain"]["stairs"]["flat_field_columns"] for c in lanes_cfg] == [0, 0, 0, 0, 6]
+    assert _leaves(lanes_cfg[2]) == {**_leaves(gated_cfg[2]), "env.terrain.stairs.flat_field_columns": 0,
+                                     "runner.schedule": "stairs-lanes"}
 
 
 def _leaves(d: dict, prefix: str = "") -> dict:
