@@ -315,6 +315,7 @@ schedules:
     - {name: climb, until: 2600, new_env: false, set: []}
   stairs-lanes:               # a candidate for `stairs`: `stairs-gated` with every robot on the lanes to 2300 (the student
                               # learns more there), then half of them on the flat field for Table IV's full commands
+                              # (docs/experiments.md#try-7)
     - {name: walk, until: 400, new_env: false, set: []}
     - name: ride
       until: 1200
