@@ -309,7 +309,7 @@ schedules:
     - name: anneal            # β_mix 1 -> 0 over at least 300 iterations, held while the running stairs_climbed is
       until: 1700             # below 0.9 of its best since 1200 (it goes on into `climb` if not yet 0 by 1700)
       new_env: false
-      set:
+      set: &gated_anneal
         - algorithm.hop_mix_iterations=[1200, 1500]
         - algorithm.hop_mix_gate=0.9
     - {name: climb, until: 2600, new_env: false, set: []}
@@ -324,7 +324,7 @@ schedules:
     - name: anneal
       until: 1700
       new_env: false
-      set: ['algorithm.hop_mix_iterations=[1200, 1500]', algorithm.hop_mix_gate=0.9]
+      set: *gated_anneal
     - {name: climb, until: 2300, new_env: false, set: []}
     - name: field             # 6 of 12 columns on the flat field (docs/experiments.md#flat-and-hop)
       until: 2650
