@@ -232,15 +232,15 @@ schedules:
   flat:                       # flat ground only, 512 robots: balance and velocity tracking (docs/experiments.md)
     - {name: flat, until: 700, new_env: false, set: [env.terrain.mode=flat, runner.num_envs=512]}
   stairs:                     # the default: a policy that climbs Table II's box stairs and drives on flat ground.
-                              # Stages after `walk` are not in the paper (README "Train")
+                              # Stages after `walk` are not in the paper (README "Train", docs/experiments.md#try-7)
     - name: walk              # the paper's curriculum on the height-field grid: gait, balance, command tracking
       until: 400
       new_env: false
       set: []
-    - name: ride              # box-stair lanes beside a flat field; on the lanes the robot executes the reference
-      until: 1600             # hop (action mix β_mix = 1, algorithm.hop_mix), paid for the metres it climbs
+    - name: ride              # every robot on box-stair lanes, where it executes the reference hop (action mix
+      until: 1200             # β_mix = 1, algorithm.hop_mix) and is paid for the metres it climbs
       new_env: true
-      set: &stairs_ride
+      set:
         - env.terrain.mode=stairs
         - &stairs_lanes >-
           env.terrain.stairs.lanes=[
@@ -253,7 +253,7 @@ schedules:
         - env.terrain.stairs.landing=6.0
         - env.terrain.stairs.lane_lin_vel_x=[0.3, 0.6]    # m/s, forward up the lanes
         - env.terrain.stairs.lane_heading=[0.0, 0.0]      # rad, facing the stairs
-        - env.terrain.stairs.flat_field_columns=2         # 2 of 8 columns drive Table IV's full commands on flat ground
+        - env.terrain.stairs.flat_field_columns=0         # no flat field until `field` (the student climbs more)
         - env.terrain.stairs.flat_field_size=16.0         # m
         - env.episode_length_s=12.0
         - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
@@ -263,70 +263,16 @@ schedules:
         - env.termination.stall_time_s=3.0                # s: standing before a riser ends the episode ...
         - env.rewards.scales.stall=-1500.0                # ... at the cost of a fall
         - algorithm.hop_mix=1.0
-        - algorithm.hop_mix_iterations=[1600, 2100]       # β_mix 1 to iteration 1600, then linearly 0 at 2100
-    - name: anneal            # β_mix 1 -> 0 (set above): the policy takes the hop over from the reference
-      until: 2100
+        - algorithm.hop_mix_iterations=[1200, 1500]       # β_mix 1 to iteration 1200, then linearly 0 at 1500 ...
+    - name: anneal            # ... held while the running stairs_climbed is below 0.9 of its best since 1200, so
+      until: 1700             # the policy takes the hop over at its pace (it goes on into `climb` if not yet 0)
+      new_env: false
+      set: [algorithm.hop_mix_gate=0.9]
+    - name: climb             # the same lanes without the mix: the blind student learns the hop after the teacher
+      until: 2300
       new_env: false
       set: []
-    - name: climb             # the same lanes and field without the mix: the student learns the hop blind
-      until: 2900
-      new_env: false
-      set: []
-  stairs-boxmix:              # a candidate for `stairs`: its stages plus the hand-staged recipe's box-mix stage on the
-                              # curriculum grid, at the hand-staged boundaries (docs/experiments.md#stairs-schedule)
-    - {name: walk, until: 600, new_env: false, set: []}
-    - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
-      until: 1100
-      new_env: true
-      set: &box_mix
-        - env.terrain.stairs_geometry=boxes
-        - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
-        - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad
-        - env.rewards.scales.stairs_hop_ref=10.0
-        - env.termination.stall_time_s=3.0                # s
-        - env.rewards.scales.stall=-1500.0
-        - algorithm.hop_mix=1.0
-        - algorithm.hop_mix_iterations=[1350, 1850]       # β_mix 1 to iteration 1350, then linearly 0 at 1850
-    - name: ride              # `stairs`'s lanes and flat field, still under the full mix, paid for the climb
-      until: 1350
-      new_env: true
-      set:
-        - env.terrain.mode=stairs
-        - *stairs_lanes
-        - env.terrain.stairs.landing=6.0
-        - env.terrain.stairs.lane_lin_vel_x=[0.3, 0.6]    # m/s
-        - env.terrain.stairs.lane_heading=[0.0, 0.0]      # rad
-        - env.terrain.stairs.flat_field_columns=2
-        - env.terrain.stairs.flat_field_size=16.0         # m
-        - env.episode_length_s=12.0
-        - env.rewards.scales.stairs_climb=100.0           # per metre
-    - {name: anneal, until: 1850, new_env: false, set: []}
-    - {name: climb, until: 3100, new_env: false, set: []}
-  stairs-gated:               # a candidate for `stairs`: its walk and ride, a shorter ride, and an anneal that holds
-                              # β_mix while the climb falls (algorithm.hop_mix_gate; docs/experiments.md#stairs-schedule)
-    - {name: walk, until: 400, new_env: false, set: []}
-    - {name: ride, until: 1200, new_env: true, set: *stairs_ride}
-    - name: anneal            # β_mix 1 -> 0 over at least 300 iterations, held while the running stairs_climbed is
-      until: 1700             # below 0.9 of its best since 1200 (it goes on into `climb` if not yet 0 by 1700)
-      new_env: false
-      set: &gated_anneal
-        - algorithm.hop_mix_iterations=[1200, 1500]
-        - algorithm.hop_mix_gate=0.9
-    - {name: climb, until: 2600, new_env: false, set: []}
-  stairs-lanes:               # a candidate for `stairs`: `stairs-gated` with every robot on the lanes to 2300 (the student
-                              # learns more there), then half of them on the flat field for Table IV's full commands
-                              # (docs/experiments.md#try-7)
-    - {name: walk, until: 400, new_env: false, set: []}
-    - name: ride
-      until: 1200
-      new_env: true
-      set: [*stairs_ride, env.terrain.stairs.flat_field_columns=0]
-    - name: anneal
-      until: 1700
-      new_env: false
-      set: *gated_anneal
-    - {name: climb, until: 2300, new_env: false, set: []}
-    - name: field             # 6 of 12 columns on the flat field (docs/experiments.md#flat-and-hop)
+    - name: field             # 6 of 12 columns drive Table IV's full commands on a flat field beside the lanes
       until: 2650
       new_env: true
       set: [env.terrain.stairs.flat_field_columns=6]
@@ -337,7 +283,15 @@ schedules:
     - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
       until: 1100
       new_env: true
-      set: *box_mix
+      set:
+        - env.terrain.stairs_geometry=boxes
+        - env.rewards.hop_ref_knee=[1.6, 0.6, 2.7]        # rad: crouch, extend, tuck
+        - env.rewards.hop_ref_lean=[0.0, 0.0, 0.5]        # rad
+        - env.rewards.scales.stairs_hop_ref=10.0
+        - env.termination.stall_time_s=3.0                # s
+        - env.rewards.scales.stall=-1500.0
+        - algorithm.hop_mix=1.0
+        - algorithm.hop_mix_iterations=[1350, 1850]       # β_mix 1 to iteration 1350, then linearly 0 at 1850
     - name: practice          # every robot on the 6-16 cm lanes, driving forward, paid for the climb
       until: 1350
       new_env: true

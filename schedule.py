@@ -1,9 +1,9 @@
 """Training schedules: the named stage lists of config.yaml's `schedules:` that train.py runs in one process.
 
 A stage is {name, until, set, new_env}: it runs iterations (previous until, until]; at its start train.py applies
-its `set` overrides (cumulative over the stages so far, then the run's own --set on top; a list among them, a YAML
-alias of another stage's, is spliced in) and rebuilds the env from the new config, resetting every robot where
-`new_env` is true (a terrain change) and carrying the robots' state over otherwise. Networks, optimizers,
+its `set` overrides (cumulative over the stages so far, then the run's own --set on top) and rebuilds the env
+from the new config, resetting every robot where `new_env` is true (a terrain change) and carrying the robots'
+state over otherwise. Networks, optimizers,
 normalizers and the iteration count go on unchanged.
 """
 import re
@@ -35,8 +35,6 @@ def stages_of(cfg: dict) -> list:
         where = f"schedules.{name}[{i}]"
         if not isinstance(st, dict):
             raise ConfigError(f"{where} must be a mapping with keys {sorted(STAGE_KEYS)}, got {st!r}")
-        if isinstance(st.get("set"), list):     # a list item (a YAML alias of another stage's list) is spliced in
-            st = {**st, "set": [x for item in st["set"] for x in (item if isinstance(item, list) else [item])]}
         if set(st) != STAGE_KEYS:
             raise ConfigError(f"{where}: unknown or missing stage keys {sorted(set(st) ^ STAGE_KEYS)} "
                               f"(a stage has {sorted(STAGE_KEYS)})")

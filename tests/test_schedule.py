@@ -138,45 +138,32 @@ def test_malformed_schedule_is_one_line_before_any_work(tmp_path, capsys, stages
 def test_unknown_schedule_in_a_subprocess_is_one_line(tmp_path):
     proc = run(write_config(tmp_path), "--run-dir", str(tmp_path / "r"), schedule="nope")
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-boxmix', 'stairs-gated', 'stairs-hop', 'stairs-lanes', 'tiny'])"]
+        "error: unknown schedule 'nope' (schedules in config.yaml: ['flat', 'paper', 'stairs', 'stairs-hop', 'tiny'])"]
 
 
 def test_shipped_schedules_resolve_and_stage_lookup():
     cfg = train.resolve_config(train.parse_args([]))             # the default command's first stage
     assert cfg["runner"]["schedule"] == "stairs" and cfg["env"]["terrain"]["mode"] == "curriculum"
     stages, configs, total = train.resolve_schedule(*train.resolve_base(train.parse_args([])))
-    assert [s["name"] for s in stages] == ["walk", "ride", "anneal", "climb"] and total == stages[-1]["until"]
+    assert total == stages[-1]["until"] == 2650
     assert configs[1]["env"]["terrain"]["mode"] == "stairs" and configs[1]["algorithm"]["hop_mix"] == 1.0
     # every method runs through the same stages (--method cts: the same boundaries, CTS's variant)
     cts_stages, cts_configs, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--method", "cts"])))
     assert cts_stages == stages and all(c["algorithm"]["method"] == "cts" for c in cts_configs)
     # a --set wins over a stage's own value in every stage
     _, mine, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--set", "algorithm.hop_mix=0.5"])))
-    assert [c["algorithm"]["hop_mix"] for c in mine] == [0.5] * 4
+    assert [c["algorithm"]["hop_mix"] for c in mine] == [0.5] * 5
     paper = train.resolve_config(train.parse_args(["--schedule", "paper"]))
     assert paper["algorithm"]["hop_mix"] == 0.0 and paper["env"]["rewards"]["scales"]["stairs_climb"] == 0.0
-    assert [schedule.stage_index(stages, i) for i in (0, 1, 400, 401, 2300, 5000)] == [0, 0, 0, 1, 3, 3]
-    # the candidate: `stairs` plus the box-mix stage on the curriculum grid, the lanes from `stairs` (a YAML alias)
-    box, box_cfg, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-boxmix"])))
-    assert [(s["name"], s["until"]) for s in box] == [("walk", 600), ("mix", 1100), ("ride", 1350), ("anneal", 1850),
-                                                       ("climb", 3100)]
-    assert box_cfg[1]["env"]["terrain"]["mode"] == "curriculum" and box_cfg[1]["algorithm"]["hop_mix"] == 1.0
-    assert box_cfg[2]["env"]["terrain"]["stairs"]["lanes"] == configs[1]["env"]["terrain"]["stairs"]["lanes"]
-    # the gated candidate: `stairs`' ride to 1200 (the stage list is an alias), then the gated anneal from 1200
-    gated, gated_cfg, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-gated"])))
-    assert [(s["name"], s["until"]) for s in gated] == [("walk", 400), ("ride", 1200), ("anneal", 1700), ("climb", 2600)]
-    assert gated[1]["set"] == stages[1]["set"] and gated_cfg[1]["algorithm"]["hop_mix_gate"] == 0.0
-    assert [(c["algorithm"]["hop_mix_iterations"], c["algorithm"]["hop_mix_gate"]) for c in gated_cfg[2:]] == \
-        [([1200, 1500], 0.9)] * 2
-    # the lanes candidate: `stairs`' ride list spliced in (a YAML alias inside the stage's list), the field shut
-    # until the last stage
-    lanes, lanes_cfg, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--schedule", "stairs-lanes"])))
-    assert [(s["name"], s["until"]) for s in lanes] == [("walk", 400), ("ride", 1200), ("anneal", 1700),
-                                                         ("climb", 2300), ("field", 2650)]
-    assert lanes[1]["set"] == stages[1]["set"] + ["env.terrain.stairs.flat_field_columns=0"]
-    assert [c["env"]["terrain"]["stairs"]["flat_field_columns"] for c in lanes_cfg] == [0, 0, 0, 0, 6]
-    assert _leaves(lanes_cfg[2]) == {**_leaves(gated_cfg[2]), "env.terrain.stairs.flat_field_columns": 0,
-                                     "runner.schedule": "stairs-lanes"}
+    assert [schedule.stage_index(stages, i) for i in (0, 1, 400, 401, 2300, 2301, 5000)] == [0, 0, 0, 1, 3, 4, 4]
+    # every robot on the lanes from `ride` to `climb` (no flat field), then 6 field columns in `field`; β_mix 1 to 1200,
+    # then annealed to 0 at 1500 under the gate, set from `anneal` on
+    assert [(s["name"], s["until"], s["new_env"]) for s in stages] == [
+        ("walk", 400, False), ("ride", 1200, True), ("anneal", 1700, False), ("climb", 2300, False),
+        ("field", 2650, True)]
+    assert [c["env"]["terrain"]["stairs"]["flat_field_columns"] for c in configs] == [0, 0, 0, 0, 6]
+    assert [(c["algorithm"]["hop_mix_iterations"], c["algorithm"]["hop_mix_gate"]) for c in configs[1:]] == \
+        [([1200, 1500], 0.0)] + [([1200, 1500], 0.9)] * 3
 
 
 def _leaves(d: dict, prefix: str = "") -> dict:
@@ -203,3 +190,14 @@ def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(sta
     differ = {k for k in set(mine) | set(theirs) if not k.startswith("schedules.") and mine.get(k) != theirs.get(k)}
     assert differ == run_keys, sorted(differ)
     assert theirs["runner.seed"] == 3
+
+
+def test_the_default_schedule_declares_the_shipped_dynawm_pt():
+    """checkpoints/dynawm.pt is `python train.py --wm res --mt on` to its end: its config equals the last stage's in
+    every key but the schedule's name (the run was made while `stairs` was named `stairs-lanes`)."""
+    stages, configs, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--wm", "res", "--mt", "on"])))
+    ckpt = torch.load(os.path.join(ROOT, "checkpoints", "dynawm.pt"), map_location="cpu", weights_only=False)
+    assert ckpt["iteration"] == stages[-1]["until"] and ckpt["stage"] == stages[-1]["name"]
+    mine, theirs = _leaves(configs[-1]), _leaves(C.upgrade_config(ckpt["config"])[0])
+    differ = {k for k in set(mine) | set(theirs) if not k.startswith("schedules.") and mine.get(k) != theirs.get(k)}
+    assert differ == {"runner.schedule"} and theirs["runner.seed"] == 0
