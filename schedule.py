@@ -3,8 +3,7 @@
 A stage is {name, until, set, new_env}: it runs iterations (previous until, until]; at its start train.py applies
 its `set` overrides (cumulative over the stages so far, then the run's own --set on top) and rebuilds the env
 from the new config, resetting every robot where `new_env` is true (a terrain change) and carrying the robots'
-state over otherwise. Networks, optimizers,
-normalizers and the iteration count go on unchanged.
+state over otherwise. Networks, optimizers, normalizers and the iteration count go on unchanged.
 """
 import re
 
