@@ -231,8 +231,9 @@ schedules:
     - {name: curriculum, until: 1500, new_env: false, set: []}
   flat:                       # flat ground only, 512 robots: balance and velocity tracking (docs/experiments.md)
     - {name: flat, until: 700, new_env: false, set: [env.terrain.mode=flat, runner.num_envs=512]}
-  stairs:                     # the default: a policy that climbs Table II's box stairs and drives on flat ground.
-                              # Stages after `walk` are not in the paper (README "Train", docs/experiments.md#try-7)
+  stairs:                     # the default, aimed at one policy for Table II's box stairs and flat ground (its student
+                              # does not climb well yet: README "Results"). Stages after `walk` are not in the paper
+                              # (README "Train", docs/experiments.md#try-7)
     - name: walk              # the paper's curriculum on the height-field grid: gait, balance, command tracking
       until: 400
       new_env: false
