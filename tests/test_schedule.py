@@ -173,6 +173,14 @@ def _leaves(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def _shipped_against_stage(shipped: str, stage_cfg: dict) -> tuple:
+    """(checkpoint, its config's leaves, the keys where they differ from stage_cfg's, schedules.* aside)."""
+    ckpt = torch.load(os.path.join(ROOT, "checkpoints", shipped), map_location="cpu", weights_only=False)
+    mine, theirs = _leaves(stage_cfg), _leaves(C.upgrade_config(ckpt["config"])[0])
+    differ = {k for k in set(mine) | set(theirs) if not k.startswith("schedules.") and mine.get(k) != theirs.get(k)}
+    return ckpt, theirs, differ
+
+
 @pytest.mark.parametrize("stage,shipped", [("climb", "dynawm-hop.pt"), ("field", "dynawm-hop-field.pt")])
 def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(stage, shipped):
     """The schedule is the recipe the shipped hop checkpoints were trained with by hand (--resume --new-env --set
@@ -182,12 +190,9 @@ def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(sta
     assert [(s["name"], s["until"], s["new_env"]) for s in stages] == [
         ("walk", 600, False), ("mix", 1100, True), ("practice", 1350, True), ("anneal", 1850, False),
         ("climb", 3100, False), ("field", 3700, True)] and total == 3700
-    ckpt = torch.load(os.path.join(ROOT, "checkpoints", shipped), map_location="cpu", weights_only=False)
+    ckpt, theirs, differ = _shipped_against_stage(shipped, configs[[s["name"] for s in stages].index(stage)])
     assert ckpt["iteration"] == next(s["until"] for s in stages if s["name"] == stage)
-    mine = _leaves(configs[[s["name"] for s in stages].index(stage)])
-    theirs = _leaves(C.upgrade_config(ckpt["config"])[0])
     run_keys = {"runner.seed", "runner.torch_threads", "env.sim.nthread", "runner.iterations", "runner.schedule"}
-    differ = {k for k in set(mine) | set(theirs) if not k.startswith("schedules.") and mine.get(k) != theirs.get(k)}
     assert differ == run_keys, sorted(differ)
     assert theirs["runner.seed"] == 3
 
@@ -196,8 +201,6 @@ def test_the_default_schedule_declares_the_shipped_dynawm_pt():
     """checkpoints/dynawm.pt is `python train.py --wm res --mt on` to its end: its config equals the last stage's in
     every key but the schedule's name (the run was made while `stairs` was named `stairs-lanes`)."""
     stages, configs, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--wm", "res", "--mt", "on"])))
-    ckpt = torch.load(os.path.join(ROOT, "checkpoints", "dynawm.pt"), map_location="cpu", weights_only=False)
+    ckpt, theirs, differ = _shipped_against_stage("dynawm.pt", configs[-1])
     assert ckpt["iteration"] == stages[-1]["until"] and ckpt["stage"] == stages[-1]["name"]
-    mine, theirs = _leaves(configs[-1]), _leaves(C.upgrade_config(ckpt["config"])[0])
-    differ = {k for k in set(mine) | set(theirs) if not k.startswith("schedules.") and mine.get(k) != theirs.get(k)}
     assert differ == {"runner.schedule"} and theirs["runner.seed"] == 0
