@@ -197,10 +197,14 @@ def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(sta
     assert theirs["runner.seed"] == 3
 
 
-def test_the_default_schedule_declares_the_shipped_dynawm_pt():
-    """checkpoints/dynawm.pt is `python train.py --wm res --mt on` to its end: its config equals the last stage's in
-    every key but the schedule's name (the run was made while `stairs` was named `stairs-lanes`)."""
-    stages, configs, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(["--wm", "res", "--mt", "on"])))
-    ckpt, theirs, differ = _shipped_against_stage("dynawm.pt", configs[-1])
+@pytest.mark.parametrize("shipped,argv,method,run_keys", [
+    ("dynawm.pt", ["--wm", "res", "--mt", "on"], "dynawm", {"runner.schedule"}),  # made while `stairs` was `stairs-lanes`
+    ("cts.pt", ["--method", "cts"], "cts", set())])
+def test_the_default_schedule_declares_the_shipped_policies(shipped, argv, method, run_keys):
+    """checkpoints/dynawm.pt and cts.pt are `python train.py ARGV` to its end: each one's config equals the last
+    stage's in every key but run_keys."""
+    stages, configs, _ = train.resolve_schedule(*train.resolve_base(train.parse_args(argv)))
+    ckpt, theirs, differ = _shipped_against_stage(shipped, configs[-1])
     assert ckpt["iteration"] == stages[-1]["until"] and ckpt["stage"] == stages[-1]["name"]
-    assert differ == {"runner.schedule"} and theirs["runner.seed"] == 0
+    assert differ == run_keys, sorted(differ)
+    assert theirs["runner.seed"] == 0 and theirs["algorithm.method"] == method
