@@ -208,3 +208,17 @@ def test_the_default_schedule_declares_the_shipped_policies(shipped, argv, metho
     assert ckpt["iteration"] == stages[-1]["until"] and ckpt["stage"] == stages[-1]["name"]
     assert differ == run_keys, sorted(differ)
     assert theirs["runner.seed"] == 0 and theirs["algorithm.method"] == method
+
+
+@pytest.mark.parametrize("shipped", sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt")))
+def test_every_shipped_checkpoint_resolves_its_schedule_for_a_resume(shipped):
+    """`train.py --resume checkpoints/X.pt --new-env` builds on a shipped policy: the config and schedule the file
+    carries pass today's checks, and the resumed run's stage is the one the file ends in."""
+    path = os.path.join(ROOT, "checkpoints", shipped)
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    args = train.parse_args(["--resume", path, "--new-env"])
+    stages, configs, total = train.resolve_schedule(*train.resolve_base(args, ckpt))
+    k = schedule.stage_index(stages, ckpt["iteration"])
+    assert total >= ckpt["iteration"]
+    if "stage" in ckpt:
+        assert stages[k]["name"] == ckpt["stage"]
