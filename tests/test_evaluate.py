@@ -381,8 +381,8 @@ def test_compare_labels_are_made_distinct_for_one_method():
 
 SHIPPED = sorted(f for f in os.listdir(os.path.join(ROOT, "checkpoints")) if f.endswith(".pt"))
 # docs/experiments.md; the others 600
-SHIPPED_ITERATION = {"dynawm.pt": 2650, "cts.pt": 2650, "dynawm-hop.pt": 3100, "cts-hop.pt": 3100,
-                     "dynawm-hop-field.pt": 3700, "cts-hop-field.pt": 3700}
+SHIPPED_ITERATION = {"dynawm.pt": 2650, "cts.pt": 2650, "dynawm-field2.pt": 2950, "dynawm-hop.pt": 3100,
+                     "cts-hop.pt": 3100, "dynawm-hop-field.pt": 3700, "cts-hop-field.pt": 3700}
 
 
 @pytest.mark.parametrize("name", SHIPPED)
