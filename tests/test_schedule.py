@@ -217,7 +217,7 @@ def test_every_shipped_checkpoint_resolves_its_schedule_for_a_resume(shipped):
     path = os.path.join(ROOT, "checkpoints", shipped)
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     args = train.parse_args(["--resume", path, "--new-env"])
-    stages, configs, total = train.resolve_schedule(*train.resolve_base(args, ckpt))
+    stages, _, total = train.resolve_schedule(*train.resolve_base(args, ckpt))
     k = schedule.stage_index(stages, ckpt["iteration"])
     assert total >= ckpt["iteration"]
     if "stage" in ckpt:
