@@ -53,6 +53,9 @@ class WheelLeggedEnv:
         if N < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
         self.rng = np.random.default_rng(seed)
+        # observation noise has its own stream, drawn (N, 30) every step: a robot's noise never shifts with the
+        # draws of other robots' resets, so a lane's trajectory does not depend on its neighbours' falls
+        self.noise_rng = np.random.default_rng([seed, 1])
         sim, ctl = cfg["sim"], cfg["control"]
         self.sim_dt, self.decimation = sim["dt"], sim["decimation"]
         self.dt = self.sim_dt * self.decimation
@@ -147,6 +150,7 @@ class WheelLeggedEnv:
         # stairs mode: robots on a stair lane (not on the flat field beside them, terrain.stairs.flat_field_columns)
         self.on_lane = (self.terrain_type < self.terrain.num_lanes) if self.terrain.mode == "stairs" \
             else np.zeros(N, bool)
+        self._own_lane_collisions()
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0
         self.terrain_level = self.rng.integers(0, init_max + 1, N)
         self.env_origins = np.zeros((N, 3))
@@ -175,6 +179,18 @@ class WheelLeggedEnv:
         self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
         self._reward_fns = [fns[n] for n in self.reward_terms]
         self.episode_sums = np.zeros((N, len(self.reward_terms)))
+
+    def _own_lane_collisions(self):
+        """Stairs mode, box steps: each simulation collides with its robot's own lane's boxes only (the other lanes'
+        get conaffinity 0 there; the flat field's robots meet none), so that a robot's trajectory does not depend
+        on the lanes beside it (docs/choices.md#lanes). The height field of stairs geometry heightfield is one
+        shared geom: there a wheel past its lane's edge still meets the neighbour."""
+        if not len(self.terrain.box_column):
+            return
+        geoms = np.array([self.model.geom(f"step{k}").id for k in range(len(self.terrain.boxes))])
+        other = np.asarray(self.terrain.box_column)[None, :] != self.terrain_type[:, None]     # (N, boxes)
+        aff = self.batch.expand("geom_conaffinity")
+        aff[:, geoms] = np.where(other, 0, aff[:, geoms])
 
     @staticmethod
     def _size(layout):
@@ -335,12 +351,17 @@ class WheelLeggedEnv:
             self.actions[ids],                                                   # 8
         ], 1)
         if not clean and self.cfg["observation"]["noise"]["enabled"]:
-            o = o + self.rng.uniform(-1, 1, o.shape) * self._noise_vec
+            o = o + self.noise_rng.uniform(-1, 1, o.shape) * self._noise_vec
         return o
 
     def base_yaw(self, ids=slice(None)) -> np.ndarray:
         """(n,) rad, the heading of the robots `ids`: their base's yaw."""
         return yaw_of(self.base_quat[ids])
+
+    def ground_height(self, x: np.ndarray, y: np.ndarray, ids=slice(None)) -> np.ndarray:
+        """Terrain height under points x, y (leading axis: the robots `ids`) in each robot's own world: in stairs
+        mode its lane alone (Terrain.height_at with its column), so that no lane's robot senses its neighbour."""
+        return self.terrain.height_at(x, y, self.terrain_type[ids])
 
     def _height_scan(self, ids=slice(None)) -> np.ndarray:
         """clip(base_z - h - nominal height, -1, 1) on the yaw-aligned grid around the robots ids."""
@@ -348,14 +369,14 @@ class WheelLeggedEnv:
         yaw = self.base_yaw(ids).astype(np.float32)
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         px, py = self._scan_x, self._scan_y
-        h = self.terrain.height_at(pos[:, :1] + c * px - s * py, pos[:, 1:2] + s * px + c * py)
+        h = self.ground_height(pos[:, :1] + c * px - s * py, pos[:, 1:2] + s * px + c * py, ids)
         return np.clip(pos[:, 2:3] - h - np.float32(self.nominal_height), -1.0, 1.0)
 
     def _privileged(self, proprio_clean, scan, ids=slice(None)) -> np.ndarray:
         """s_t of the robots `ids` (all by default) from their clean o_t and height scan."""
         sc = self.cfg["observation"]["scales"]
         pos = self.base_pos[ids]
-        ground = self.terrain.height_at(pos[:, 0], pos[:, 1])
+        ground = self.ground_height(pos[:, 0], pos[:, 1], ids)
         dyn = np.concatenate([self.friction[ids, None], self.restitution[ids, None], self.added_mass[ids, None],
                               self.com_offset[ids], self.motor_strength[ids, None], self.kp_factor[ids, None],
                               self.kd_factor[ids, None]], 1)
@@ -566,7 +587,7 @@ class WheelLeggedEnv:
         # spawn above the highest terrain within reach of the wheels
         probe = np.linspace(-0.3, 0.3, 7)
         gx, gy = np.meshgrid(probe, probe, indexing="ij")
-        ground = self.terrain.height_at(xy[:, :1] + gx.ravel(), xy[:, 1:] + gy.ravel()).max(1)
+        ground = self.ground_height(xy[:, :1] + gx.ravel(), xy[:, 1:] + gy.ravel(), ids).max(1)
         qpos[:, 0:2] = xy
         qpos[:, 2] = ground + self.nominal_height + init["height_margin"]
         qpos[:, 3:7] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
@@ -623,6 +644,7 @@ class WheelLeggedEnv:
         d["sim"] = {f: np.array(self.batch.bind(f)) for f in self._SIM_FIELDS}
         d["terrain_checksum"] = self._terrain_checksum()
         d["rng"] = json.dumps(self.rng.bit_generator.state)
+        d["noise_rng"] = json.dumps(self.noise_rng.bit_generator.state)
         d["last_obs"] = self.get_observations()
         d["num_envs"] = self.num_envs
         return d
@@ -647,5 +669,8 @@ class WheelLeggedEnv:
             self.batch.bind(f)[...] = np.asarray(d["sim"][f])
         self.batch.forward()
         self.rng.bit_generator.state = json.loads(d["rng"])
+        if "noise_rng" not in d:
+            raise ValueError("env state lacks 'noise_rng'")
+        self.noise_rng.bit_generator.state = json.loads(d["noise_rng"])
         self.last_obs = {k: np.asarray(v).copy() for k, v in d["last_obs"].items()}
         self._refresh_state()

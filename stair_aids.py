@@ -173,14 +173,14 @@ class StairAids:
         ground = self._wheel_ground()                                                 # (N, 2)
         ahead = np.arange(-env.wheel_radius, lookahead + 1e-9, RISER_SAMPLE)          # m past the wheel's front
         pts = w[:, :, None, :] + (env.wheel_radius + ahead)[None, None, :, None] * fwd   # (N, 2, K, 2)
-        rise = env.terrain.height_at(pts[..., 0], pts[..., 1]) - ground[..., None] > min_rise
+        rise = env.ground_height(pts[..., 0], pts[..., 1]) - ground[..., None] > min_rise
         first = np.argmax(rise, axis=2)
         return np.where(rise.any(axis=2), ahead[first], np.inf)
 
     def _wheel_ground(self, ids=slice(None)) -> np.ndarray:
         """(n, 2) m, the terrain height under each wheel's centre (robots `ids`)."""
         w = self.env.wheel_pos_w[ids]
-        return self.env.terrain.height_at(w[..., 0], w[..., 1])
+        return self.env.ground_height(w[..., 0], w[..., 1], ids)
 
     def _ground_under_wheels(self, ids=slice(None)) -> np.ndarray:
         """(n,) m, the lower of the terrain heights under the two wheels' centres: a wheel's centre is over a

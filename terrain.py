@@ -41,6 +41,7 @@ class Terrain:
         self.mode = cfg["mode"]
         self._min4 = None
         self.boxes = []                # (centre xyz, half sizes xyz) of solid boxes MuJoCo collides with
+        self.box_column = []           # stairs mode: the column (lane) of each box, for per-robot collision filtering
         self.collision_heights = None  # the height field MuJoCo collides with, where it differs from `heights`
         if self.mode == "stairs":
             self._build_stairs(cfg["stairs"], rng)
@@ -198,6 +199,11 @@ class Terrain:
         # the flat field (not in the paper): a square beside the last lane; its columns spawn at its centre
         self.origins[0, len(lanes):] = (field / 2, lane_w * len(lanes) + field / 2, 0.0)
         boxes = []          # the solid steps and lips (collided with when geometry is boxes)
+        box_column = []
+        # each column's world alone (height_at with `column`): its own lane's profile across the lane, flat ground
+        # elsewhere; the flat field's columns see flat ground everywhere. Min over neighbouring samples, as height_at.
+        self._column_min2 = np.zeros((n_cols, nx - 1), np.float32)
+        self._column_y = np.full((n_cols, 2), np.nan)      # y extent of each column's lane; NaN: no lane
         for i, (edges, tops, top_x, lane) in enumerate(profiles):
             y_half = lane_w / 2
             for k, (x0, top) in enumerate(zip(edges, tops)):
@@ -205,9 +211,11 @@ class Terrain:
                 # solid from 0.1 m under the ground up to the tread
                 boxes.append((((x0 + x1) / 2, self.lane_y[i], (top - 0.1) / 2),
                               ((x1 - x0) / 2, y_half, (top + 0.1) / 2)))
+                box_column.append(i)
                 if lane["lip"] > 0:   # one height-map sample wide, as in the height map
                     boxes.append(((x0 + hs / 2, self.lane_y[i], top + lane["lip"] / 2),
                                   (hs / 2, y_half, lane["lip"] / 2)))
+                    box_column.append(i)
             # a step's rise sits at its edge: samples at x >= edge take that step's height
             idx = np.searchsorted(edges, xs + 1e-9, side="right") - 1
             prof = np.where(idx >= 0, tops[np.clip(idx, 0, None)], 0.0)
@@ -215,16 +223,30 @@ class Terrain:
             prof[np.searchsorted(xs, edges - 1e-9)] += lane["lip"]
             j0 = nb + int(round(i * lane_w / hs))
             self.heights[:, j0:j0 + int(round(lane_w / hs)) + 1] = prof[:, None]
+            self._column_min2[i] = np.minimum(prof[:-1], prof[1:])
+            self._column_y[i] = (i * lane_w, (i + 1) * lane_w)
             self.lane_start_x[i], self.lane_top_x[i] = edges[0], top_x
             self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)
             self.labels[0, i] = lane["riser"]
         self.types = [f"lane{i}" for i in range(len(lanes))] + ["flat_field"] * n_field
         if self.geometry == "boxes":
-            self.boxes = boxes
+            self.boxes, self.box_column = boxes, box_column
 
     # -- queries -------------------------------------------------------------------------------
-    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Terrain height under points (any shape), the minimum of the 2 x 2 surrounding samples."""
+    def height_at(self, x: np.ndarray, y: np.ndarray, column: np.ndarray = None) -> np.ndarray:
+        """Terrain height under points (any shape), the minimum of the 2 x 2 surrounding samples.
+
+        In stairs mode `column` (one per leading index of x, e.g. each robot's terrain_type) gives the height in
+        that column's world alone: its own lane across the lane's width, flat ground everywhere else (flat
+        everywhere for the flat field). A robot's scan then never sees the lane beside it, as its simulation never
+        collides with it (env.py); without `column`, the shared map of every lane.
+        """
+        if column is not None and self.mode == "stairs":
+            col = np.asarray(column).reshape(np.shape(column) + (1,) * (np.ndim(x) - np.ndim(column)))
+            n = self._column_min2.shape[1]
+            i = np.clip(((x - self.x0) / self.hs).astype(np.int64), 0, n - 1)
+            lo, hi = self._column_y[col, 0], self._column_y[col, 1]
+            return np.where((y >= lo) & (y <= hi), self._column_min2[col, i], np.float32(0.0))
         if self._min4 is None:   # min over each 2 x 2 block, once: one gather per query point
             h = self.heights
             self._min4 = np.minimum(np.minimum(h[:-1, :-1], h[1:, :-1]), np.minimum(h[:-1, 1:], h[1:, 1:]))

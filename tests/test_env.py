@@ -217,7 +217,7 @@ def test_state_dict_keys_are_the_checkpoint_format():
         "episode_step", "command_timer", "heading_cmd", "episode_sums", "commanded_distance", "obs_history",
         "friction", "restitution", "added_mass", "com_offset", "motor_strength", "kp_factor", "kd_factor",
         "terrain_level", "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer",
-        "climb_best", "sim", "terrain_checksum", "rng", "last_obs", "num_envs"]
+        "climb_best", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
     state["stall_timer"][:] = 0.5               # state_dict holds copies
     e.load_state_dict(state)
     assert e.stall_timer.tolist() == [0.5, 0.5]
@@ -520,6 +520,69 @@ def test_stairs_boxes_match_the_height_map():
         assert top == pytest.approx(0.18 * (k + 1))
         assert T.height_at(np.array([x]), np.array([y]))[0] == pytest.approx(top, abs=1e-6)
         assert g.pos[0] - g.size[0] == pytest.approx(2.0 + 0.35 * k)     # the riser sits at its edge
+
+
+def _middle_lane_run(lanes, overrides, steps=20):
+    """Robot 1 of three (one per lane) dropped with its right wheel over lane 0's third tread, driving forward
+    on the reference hop's legs where defined; returns its qpos, s_t, o_t, rewards and dones, stacked over steps."""
+    e = make_env(3, overrides=("env.terrain.mode=stairs", *overrides), lanes=lanes)
+    obs = e.reset()
+    T = e.terrain
+    x = T.lane_start_x[1] + 2.5 * lanes[1]["tread"]
+    top = 3 * lanes[1]["riser"]
+    e._qpos[1, 0:3] = (x, T.lane_y[1] - 0.95, top + e.nominal_height + 0.02)   # wheels 0.14 m either side of it
+    e.batch.forward(ids=[1])
+    rows = []
+    for _ in range(steps):
+        a = np.nan_to_num(e.hop_ref_actions()).astype(np.float32)
+        a[:, 3] = a[:, 7] = 0.4                                                 # wheels: about 0.5 m/s
+        obs, rew, done, _ = e.step(a)
+        rows.append((e._qpos[1].copy(), obs["privileged"][1], obs["obs"][1], rew[1], done[1]))
+    return [np.array(r) for r in zip(*rows)]
+
+
+@pytest.mark.parametrize("overrides", [
+    ("env.observation.noise.enabled=false", "env.randomization.enabled=false"),        # an evaluation scene
+    ("env.rewards.scales.stairs_hop_ref=10.0", "env.rewards.scales.stairs_climb=100.0",   # a training lane: aids,
+     "env.terrain.stairs.flat_field_columns=2", "env.observation.noise.enabled=true",      # noise, the flat field
+     "env.randomization.enabled=true")])
+def test_a_lanes_trajectory_does_not_depend_on_the_lanes_beside_it(overrides):
+    """The same lane between twins, then between a 20 cm and a 4 cm lane: bit-identical for the robot on it, though
+    its right wheel and scan reach over lane 0 (a lane's robot collides with and senses its own lane only)."""
+    mid = dict(LANE, riser=0.12)
+    twins = _middle_lane_run([mid, mid, mid], overrides)
+    others = _middle_lane_run([dict(LANE, riser=0.20), mid, dict(LANE, riser=0.04)], overrides)
+    assert not twins[4].any()                        # no reset of robot 1 in the window: one episode compared
+    for a, b in zip(twins, others):
+        assert np.array_equal(a, b)
+    # its own lane is still under it: dropped over its own tread instead, it lands there (0.36 m up)
+    e = make_env(1, overrides=("env.terrain.mode=stairs", "env.randomization.enabled=false"), lanes=[mid])
+    e.reset()
+    e._qpos[0, 0:3] = (e.terrain.lane_start_x[0] + 2.5 * mid["tread"], e.terrain.lane_y[0], 0.36 + e.nominal_height + 0.02)
+    e.batch.forward()
+    for _ in range(15):
+        e.step(np.zeros((1, 8), np.float32))
+    assert e.base_pos[0, 2] == pytest.approx(0.36 + e.nominal_height, abs=0.05)
+    # and where a wheel is over lane 0, robot 1's world is flat ground there: height 0 under it, lane 0's own 0.36
+    y0 = e.terrain.lane_y[0]
+    three = make_env(3, overrides=("env.terrain.mode=stairs",), lanes=[mid, mid, mid])
+    x = np.array([[three.terrain.lane_start_x[0] + 2.5 * mid["tread"]]] * 2)
+    assert three.terrain.height_at(x, np.array([[y0], [y0]]), np.array([0, 1])).ravel() == pytest.approx([0.36, 0.0])
+
+
+def test_observation_noise_does_not_shift_with_other_robots_resets():
+    """A neighbour's reset draws its randomization and command from env.rng; robot 1's noisy o_t is unchanged."""
+    runs = []
+    for reset_neighbour in (False, True):
+        e = make_env(3, seed=4, overrides=FLAT)
+        e.reset()
+        rows = []
+        for t in range(6):
+            if t == 2 and reset_neighbour:
+                e._reset_robots(np.array([0]))
+            rows.append(e.step(np.zeros((3, 8), np.float32))[0]["obs"][1])
+        runs.append(np.array(rows))
+    assert e.cfg["observation"]["noise"]["enabled"] and np.array_equal(*runs)
 
 
 def test_stairs_heightfield_geometry_collides_with_the_height_map():
