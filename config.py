@@ -67,7 +67,9 @@ BOUNDS = {
                                   "terrain.horizontal_scale", "terrain.stairs.horizontal_scale",
                                   "terrain.stairs.flat_field_size", "terrain.stairs.lane_width")},
     **{f"env.{k}": _NONNEG for k in ("sim.nthread", "observation.noise.level", "commands.heading_gain",
-                                     "termination.stall_time_s", "terrain.stairs.flat_field_columns")},
+                                     "termination.stall_time_s", "terrain.stairs.flat_field_columns",
+                                     "termination.down_time_s", "init.fallen_offset")},
+    "env.init.fallen_prob": _UNIT,
     **{f"env.{k}": _ONE_UP for k in ("sim.decimation", "observation.history_len", "terrain.num_levels")},
     **{f"policy.{k}": _POS for k in ("init_std", "obs_clip")},
     "policy.latent_dim": _ONE_UP,
@@ -201,6 +203,10 @@ LEGACY_VALUES = {
     "env.terrain.stairs.lane_heading": None,
     "runner.schedule": None,                  # one stage to runner.iterations
     "schedules": CURRENT,
+    "env.init.fallen_prob": 0.0,              # every robot started upright
+    "env.init.fallen_states": CURRENT,        # unused when fallen_prob is 0
+    "env.init.fallen_offset": CURRENT,
+    "env.termination.down_time_s": 0.0,       # a fall ended the episode at once
 }
 
 

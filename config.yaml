@@ -30,7 +30,11 @@ env:
   init:
     xy_offset: 0.5            # m, spawn uniformly within +-this of the tile origin
     yaw: [-3.14159, 3.14159]  # rad, spawn heading
-    height_margin: 0.03       # m, spawn this far above the terrain
+    height_margin: 0.03       # m, spawn this far above the terrain (a fallen start: its lowest point)
+    fallen_prob: 0.25         # §IV-A: share of resets that start lying down in one of fallen_states (the paper gives
+                              # none; docs/choices.md#fallen-starts); 0 = every robot starts upright
+    fallen_states: [front, back, left, right]   # §IV-A "front, down, or lying on either side" (docs/choices.md)
+    fallen_offset: 0.3        # rad, uniform +- perturbation of a fallen start's roll and pitch (§IV-A's "pose offset")
   terrain:
     mode: curriculum          # curriculum (training grid) | flat | stairs (evaluation lanes)
     horizontal_scale: 0.1     # m between height samples; a riser becomes a ramp this wide (legged_gym: 0.1). docs/choices.md
@@ -131,6 +135,8 @@ env:
                               # touches the nosing on every climb of a riser above ~12 cm (docs/choices.md)
     contact_force: 1.0        # N
     max_tilt: 0.8             # |g_xy| of projected gravity (0.8 = 53 deg)
+    down_time_s: 5.0          # s a robot may stay down (contact above or tilt) before its episode ends: a fall is
+                              # recoverable, as the paper's fallen starts need; 0 = a fall ends it at once (docs/choices.md)
     max_qvel: 1000.0          # rad/s or m/s; above this the simulation counts as unstable
     stall_time_s: 0.0         # s; > 0 ends the episode of a robot told to drive whose base moved under
                               # stall_distance in this long. Not in the paper (0 = off): stairs practice (docs/experiments.md)
@@ -237,7 +243,9 @@ schedules:
     - name: walk              # the paper's curriculum on the height-field grid: gait, balance, command tracking
       until: 400
       new_env: false
-      set: []
+      set:                    # upright starts, a fall ends the episode, as checkpoints/dynawm.pt trained: §IV-A's
+        - env.init.fallen_prob=0.0          # fallen starts come to this schedule with its next full run (README)
+        - env.termination.down_time_s=0.0
     - name: ride              # every robot on box-stair lanes, where it executes the reference hop (action mix
       until: 1200             # β_mix = 1, algorithm.hop_mix) and is paid for the metres it climbs
       new_env: true
@@ -280,7 +288,8 @@ schedules:
   stairs-hop:                 # the hand-staged recipe of checkpoints/dynawm-hop.pt (to 3100) and its field stage
                               # (dynawm-hop-field.pt, to 3700) as one schedule; not in the paper after `walk`
                               # (docs/experiments.md#action-mix, #anneal, #student, #flat-and-hop)
-    - {name: walk, until: 600, new_env: false, set: []}
+    - {name: walk, until: 600, new_env: false,    # upright starts, a fall ends the episode, as these were trained
+       set: [env.init.fallen_prob=0.0, env.termination.down_time_s=0.0]}
     - name: mix               # the curriculum grid with box stairs tiles, every robot under the full action mix
       until: 1100
       new_env: true

@@ -19,10 +19,18 @@ import numpy as np
 from mujoco import batch as mjbatch
 
 from config import ConfigError, check_ranges, default_env_config, merge_config
-from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_rotate_inverse, restitution_to_dampratio,
-                   robot_spec, yaw_of)
+from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_from_euler, quat_rotate_inverse,
+                   restitution_to_dampratio, robot_spec, yaw_of)
 from stair_aids import StairAids
 from terrain import Terrain, flat_world
+
+
+# §IV-A: "the robot's initial base pose was randomized across four states—front, down, or lying on either side".
+# Read as: on its front, on its back, on its left side, on its right side (docs/choices.md#fallen-starts);
+# (roll, pitch) of the base in rad, before the pose offset and the spawn yaw.
+FALLEN_STATES = {"front": (0.0, np.pi / 2), "back": (0.0, -np.pi / 2), "left": (-np.pi / 2, 0.0),
+                 "right": (np.pi / 2, 0.0)}
+UPRIGHT_TILT, UPRIGHT_HEIGHT = 0.3, 0.8     # upright: |g_xy| below this, base height at least this x nominal
 
 
 # ----------------------------------------------------------------------------------------------
@@ -80,7 +88,20 @@ class WheelLeggedEnv:
         self.base_body = m.body("base").id
         self.wheel_bodies = np.array([m.body("wheel_L").id, m.body("wheel_R").id])
         self.wheel_radius = float(m.geom("wheel_L").size[0])     # m
-        self.contact_bodies = np.array([m.body(b).id for b in cfg["termination"]["contact_bodies"]])
+        bodies = [m.body(i).name for i in range(1, m.nbody)]
+        for b in cfg["termination"]["contact_bodies"]:
+            if b not in bodies:
+                raise ConfigError(f"env.termination.contact_bodies: no body '{b}' in robot.xml (one of {bodies})")
+        self.contact_bodies = np.array([m.body(b).id for b in cfg["termination"]["contact_bodies"]], np.int64)
+        init = cfg["init"]
+        bad = [st for st in init["fallen_states"] if st not in FALLEN_STATES]
+        if bad or not init["fallen_states"]:
+            raise ConfigError(f"env.init.fallen_states={init['fallen_states']!r}: expected a non-empty list of "
+                              f"{', '.join(FALLEN_STATES)}")
+        if init["fallen_prob"] > 0 and cfg["termination"]["down_time_s"] <= 0:
+            raise ConfigError(f"env.init.fallen_prob={init['fallen_prob']} needs env.termination.down_time_s > 0: "
+                              "a robot that starts lying down would be ended at its first step")
+        self._down_limit = max(1, int(np.ceil(cfg["termination"]["down_time_s"] / self.dt - 1e-6)))   # policy steps
         self.robot_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] != 0])
         key = m.keyframe("home")
         self.qpos_home = key.qpos.copy()
@@ -101,6 +122,8 @@ class WheelLeggedEnv:
         self._time = b.bind("time")
         self._cfrc = b.bind("cfrc_ext")      # contact wrenches, from the start of the last substep
         self._xpos = b.bind("xpos")
+        if cfg["init"]["fallen_prob"] > 0:   # outputs are copied out only once bound: the geoms, to lay a robot down
+            self._geom_xpos, self._geom_xmat = b.bind("geom_xpos"), b.bind("geom_xmat")
         self._body_mass = b.expand("body_mass")
         self._body_ipos = b.expand("body_ipos")
         self._geom_friction = b.expand("geom_friction")
@@ -132,6 +155,9 @@ class WheelLeggedEnv:
         self.last_base_vel_w = np.zeros((N, 3))
         self.torques = np.zeros((N, 8))
         self.episode_step = np.zeros(N, np.int64)
+        self.down_steps = np.zeros(N, np.int64)     # consecutive policy steps down (termination.down_time_s)
+        self.start_state = np.full(N, -1, np.int64)  # the episode's start: -1 upright, else fallen_states' index
+        self.stood_up = np.zeros(N, bool)           # upright at some step of this episode
         self.command_timer = np.zeros(N)
         self.heading_cmd = np.zeros(N)   # rad, world-frame target heading (commands.heading_command)
         self.commanded_distance = np.zeros(N)
@@ -467,11 +493,27 @@ class WheelLeggedEnv:
     # ------------------------------------------------------------------------------------------
     # Termination, curriculum, resets
     # ------------------------------------------------------------------------------------------
-    def _terminated(self) -> np.ndarray:
+    def is_down(self) -> np.ndarray:
+        """(N,) robots down: contact on termination.contact_bodies above contact_force, or tilt above max_tilt."""
         t = self.cfg["termination"]
-        contact = np.linalg.norm(self._cfrc[:, self.contact_bodies, 3:6], axis=2).max(1) > t["contact_force"]
         tilt = np.linalg.norm(self.projected_gravity[:, :2], axis=1) > t["max_tilt"]
-        return contact | tilt | self.aids.stalled()      # stair aids: the stall termination
+        if not len(self.contact_bodies):
+            return tilt
+        return tilt | (np.linalg.norm(self._cfrc[:, self.contact_bodies, 3:6], axis=2).max(1) > t["contact_force"])
+
+    def is_upright(self) -> np.ndarray:
+        """(N,) robots upright: |g_xy| < 0.3 and the base at least 0.8 x its nominal height above the terrain."""
+        height = self.base_pos[:, 2] - self.ground_height(self.base_pos[:, 0], self.base_pos[:, 1])
+        return (np.linalg.norm(self.projected_gravity[:, :2], axis=1) < UPRIGHT_TILT) & \
+            (height >= UPRIGHT_HEIGHT * self.nominal_height)
+
+    def _terminated(self) -> np.ndarray:
+        """A robot down for termination.down_time_s on end (0: at its first step down, a fall ends the episode;
+        > 0: a fall is recoverable, as the paper's fallen starts need), or stalled (stair aids)."""
+        down = self.is_down()
+        self.down_steps = np.where(down, self.down_steps + 1, 0)
+        self.stood_up |= self.is_upright()
+        return (self.down_steps >= self._down_limit) | self.aids.stalled()      # stair aids: the stall termination
 
     def _episode_stats(self, ids) -> dict:
         length_s = np.maximum(self.episode_step[ids], 1) * self.dt
@@ -479,6 +521,9 @@ class WheelLeggedEnv:
                  for k, n in enumerate(self.reward_terms)}
         stats["length_s"] = float(length_s.mean())
         stats["terrain_level"] = float(self.terrain_level[ids].mean())
+        fallen = ids[self.start_state[ids] >= 0]
+        if len(fallen):                     # episodes that started lying down: the share that got upright
+            stats["fallen_stood_up"] = float(self.stood_up[fallen].mean())
         lane = ids[self.on_lane[ids]]
         if len(lane):                       # fraction of its lane's flight the base had passed, 0..1
             start, top = self.stairs_start_x[lane], self.stairs_top_x[lane]
@@ -597,10 +642,22 @@ class WheelLeggedEnv:
         joint[:, WHEEL] = 0.0
         qpos[:, 7 + np.arange(8)] = 0.0
         qpos[:, self.joint_qpos] = joint
+        state = self._draw_fallen(n)         # after every other draw: upright-only configs keep their RNG stream
+        fallen = state >= 0
+        if fallen.any():
+            names = init["fallen_states"]
+            rp = np.array([FALLEN_STATES[names[k]] for k in state[fallen]])
+            off = self.rng.uniform(-1, 1, (int(fallen.sum()), 2)) * init["fallen_offset"]
+            qpos[fallen, 3:7] = quat_from_euler(rp[:, 0] + off[:, 0], rp[:, 1] + off[:, 1], yaw[fallen])
         self._qpos[ids] = qpos
         self._qvel[ids] = 0.0
         self._ctrl[ids] = 0.0
         self.batch.forward(ids=ids)
+        if fallen.any():
+            self._lay_on_ground(ids[fallen], init["height_margin"])
+        self.start_state[ids] = state
+        self.stood_up[ids] = False
+        self.down_steps[ids] = 0
         self._time[ids] = 0.0
         self._expected_time[ids] = 0.0
         self.episode_step[ids] = 0
@@ -614,6 +671,34 @@ class WheelLeggedEnv:
         self._resample_commands(ids)
         self._refresh_state(ids)
         self.aids.reset(ids)             # stair aids: fresh flight times, stall timer and climb ratchet
+
+    def _draw_fallen(self, n: int) -> np.ndarray:
+        """(n,) start states of n resets: -1 upright, else an index into init.fallen_states (uniform), with
+        probability init.fallen_prob (§IV-A gives none; docs/choices.md#fallen-starts). No draw at 0."""
+        init = self.cfg["init"]
+        if init["fallen_prob"] <= 0:
+            return np.full(n, -1, np.int64)
+        lying = self.rng.uniform(size=n) < init["fallen_prob"]
+        which = self.rng.integers(0, len(init["fallen_states"]), n)
+        return np.where(lying, which, -1)
+
+    def _lay_on_ground(self, ids, margin: float):
+        """Shift the robots `ids` (posed and forwarded) up or down so that the lowest point of their geoms' boxes
+        is `margin` above the highest terrain under their reach: a lying robot starts in no penetration."""
+        m = self.model
+        g = self.robot_geoms
+        xmat = self._geom_xmat[ids][:, g].reshape(len(ids), len(g), 3, 3)
+        xpos = self._geom_xpos[ids][:, g]
+        centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        z_low = xpos[..., 2] + np.einsum("ngj,gj->ng", xmat[:, :, 2, :], centre) \
+            - np.einsum("ngj,gj->ng", np.abs(xmat[:, :, 2, :]), half)
+        lowest = z_low.min(1)
+        probe = np.linspace(-0.7, 0.7, 15)          # m: legs and wheels reach 0.6 m from a lying base
+        gx, gy = np.meshgrid(probe, probe, indexing="ij")
+        base = self._qpos[ids, 0:2]
+        ground = self.ground_height(base[:, :1] + gx.ravel(), base[:, 1:] + gy.ravel(), ids).max(1)
+        self._qpos[ids, 2] += ground + margin - lowest
+        self.batch.forward(ids=ids)
 
     # ------------------------------------------------------------------------------------------
     # Stairs mode geometry, checkpoint state
@@ -634,7 +719,7 @@ class WheelLeggedEnv:
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
-                     "env_origins", "_expected_time")      # then the stair aids' StairAids.STATE_ARRAYS
+                     "env_origins", "_expected_time", "down_steps", "start_state", "stood_up")      # then the stair aids' StairAids.STATE_ARRAYS
     _SIM_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
 
     def state_dict(self) -> dict:

@@ -2,8 +2,9 @@
 
 The metrics are metrics.py's; the protocol's constants and grid, the paper's method labels, the progress bar, the
 aggregation into cells, results.json (written and read), the tables and the figures report.py's; --video and --view
-video.py's; --reference-hop hop_check.py's (imports run evaluate -> video, hop_check -> report -> metrics; video and
-hop_check take this module's scene helpers inside their functions).
+video.py's; --reference-hop hop_check.py's; the stand-up test recovery.py's; --export export.py's (imports run
+evaluate -> video, hop_check, recovery, export -> report -> metrics; those four take this module's scene helpers
+inside their functions).
 Importing this module stays cheap: torch, mujoco, env.py and matplotlib are imported only inside the functions that
 need them.
 """
@@ -19,7 +20,9 @@ import time
 
 import numpy as np
 
+import export
 import hop_check
+import recovery
 import video
 from config import ConfigError, check_output_dir
 from metrics import MotionAccumulator, SuccessDetector, mean_std
@@ -105,11 +108,14 @@ def _with_overrides(c: dict, overrides) -> dict:
 
 def eval_base(cfg_env: dict) -> dict:
     """A copy of the checkpoint's env config for a test: physics on all cores, whatever the training used
-    (a training beside another one ran with env.sim.nthread=1), and the stair aids' reward terms off; --set
-    env.sim.nthread=N still applies."""
+    (a training beside another one ran with env.sim.nthread=1), the stair aids' reward terms off, upright starts
+    and a fall that ends the trial (the stand-up test, recovery.py, sets its own); --set env.sim.nthread=N still
+    applies."""
     import stair_aids
     c = copy.deepcopy(cfg_env)
     c["sim"]["nthread"] = 0
+    c["init"]["fallen_prob"] = 0.0              # upright starts, and a fall ends a trial (recovery.py: the stand-up)
+    c["termination"]["down_time_s"] = 0.0
     scales = c["rewards"]["scales"]
     for name in scales:                       # training aids' rewards: a test reads none, and they cost time
         if hasattr(stair_aids.StairAids, f"_reward_{name}"):
@@ -348,7 +354,7 @@ def run_probe(agent, policy: str, ckpt: dict, cfg_env: dict, num_agents: int, se
 def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str | None = None, seed: int = 0,
                         noise: bool = False, randomize: bool = False, overrides=(), log=print,
                         risers=None, probe_only: bool = False, flat_only: bool = False, treads=None,
-                        quick: bool = False, progress: bool = True):
+                        quick: bool = False, progress: bool = True, recovery_only: bool = False):
     """Run the whole protocol on one checkpoint. Returns (results dict, probe samples per run).
 
     `risers` and `treads` (m) replace Table II's, e.g. lower risers for a policy still on the curriculum.
@@ -357,11 +363,13 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     `probe_only` runs only the representation probe (Table I, PCA): the results then hold no
     "success", "table5" or "flat" entries. `flat_only` runs only the flat-ground tracking test: the
     results hold "flat" and no "success", "table5" or "representation", and no probe samples come back.
+    `recovery_only` runs only the stand-up test (recovery.py): the results hold "recovery" alone.
     Each section draws its own seeds, so a section run alone gives the numbers of the full protocol.
     """
     import checkpoint
-    if probe_only and flat_only:
-        raise ValueError("probe_only and flat_only exclude each other")
+    if probe_only + flat_only + recovery_only > 1:
+        raise ValueError("probe_only, flat_only and recovery_only exclude each other")
+    only = probe_only or flat_only or recovery_only
     risers = [float(h) for h in (PROTOCOL["risers_m"] if risers is None else risers)]
     treads = [float(t) for t in (PROTOCOL["treads_m"] if treads is None else treads)]
     cfg, agent, ckpt = load_agent(path)
@@ -373,30 +381,32 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
     dt = cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"]
     # the sections and their planned policy steps (the bar's units); each simulates all runs at once
     sections = []
-    if not probe_only:
+    if flat_only or not only:
         sections.append(("flat ground", int(math.ceil(PROTOCOL["flat"]["episode_s"] / dt))))
-    if not (probe_only or flat_only):
+    if not only:
         sections.append(("Table II grid", stairs_steps(lanes, PROTOCOL["command_vx_m_s"], dt)))
         sections += [(f"Table V {name}", stairs_steps([sc["lane"]], sc["command_vx_m_s"], dt))
                      for name, sc in PROTOCOL["table5"].items()]
-    if not flat_only:
+    if recovery_only or not only:
+        sections += [(f"stand up {st}", recovery.recovery_steps(dt)) for st in PROTOCOL["recovery"]["states"]]
+    if probe_only or not only:
         sections.append(("probe", probe_plan(dt)[2]))
     plan = dict(sections)
     kw = dict(noise=noise, randomize=randomize, overrides=overrides)
     # before any work: one robot on one lane fails here for a checkpoint this env cannot take, or a bad --set
     make_env(scene_env_cfg(cfg_env, lanes[:1], PROTOCOL["command_vx_m_s"], 1.0, **kw), 1, seed, ckpt)
     bar = Progress(sum(plan.values()), enabled=progress)
-    grid_runs, t5_runs, probe_runs, flat_runs = [], {}, [], []
+    grid_runs, t5_runs, probe_runs, flat_runs, rec_runs = [], {}, [], [], {}
     t_start = time.time()
     # Every section simulates its `runs` x `agents` robots in one batch (robot i belongs to run (i // lanes) % runs);
     # a Table V scene has a lane per run, so that each run meets its own draw of an irregular flight.
     try:
-        if not probe_only:
+        if flat_only or not only:
             out = run_flat(agent, policy, ckpt, cfg_env, agents * runs, seed + 3, **kw,
                            progress=bar.section("flat ground", plan["flat ground"], "flat"))
             run_of = np.arange(agents * runs) % runs
             flat_runs = [flat_means(out, run_of == r) for r in range(runs)]
-        if not (probe_only or flat_only):
+        if not only:
             out = run_stairs(agent, policy, ckpt, cfg_env, lanes, agents * runs, PROTOCOL["command_vx_m_s"], seed,
                              **kw, progress=bar.section("Table II grid", plan["Table II grid"], "grid"))
             grid_runs = split_runs(out, (np.arange(out["lane"].size) // len(lanes)) % runs, runs)
@@ -405,7 +415,12 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
                                  seed + 1, friction=sc["friction"], **kw,
                                  progress=bar.section(f"Table V {name}", plan[f"Table V {name}"], name))
                 t5_runs[name] = split_runs(out, out["lane"], runs)
-        if not flat_only:
+        if recovery_only or not only:
+            for k, st in enumerate(PROTOCOL["recovery"]["states"]):
+                out = recovery.run_recovery(agent, policy, ckpt, cfg_env, st, agents * runs, seed + 4 + k, **kw,
+                                            progress=bar.section(f"stand up {st}", plan[f"stand up {st}"], st))
+                rec_runs[st] = split_runs(out, np.arange(agents * runs) % runs, runs)
+        if probe_only or not only:
             out = run_probe(agent, policy, ckpt, cfg_env, agents, seed + 2, **kw, runs=runs,
                             progress=bar.section("probe", plan["probe"], "probe"))
             probe_runs = [{**p, "num_robots": out["num_robots"] // runs} for p in split_runs(out, out["run"], runs)]
@@ -426,7 +441,7 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         "protocol": {**copy.deepcopy(PROTOCOL), "risers_m": risers, "treads_m": treads, "runs": runs,
                      "agents_per_lane": agents, "seed": seed,
                      "noise": noise, "randomization": randomize, "overrides": list(overrides),
-                     "quick": quick, "probe_only": probe_only, "flat_only": flat_only,
+                     "quick": quick, "probe_only": probe_only, "flat_only": flat_only, "recovery_only": recovery_only,
                      "policy_dt_s": cfg_env["sim"]["dt"] * cfg_env["sim"]["decimation"],
                      "training_friction_range": cfg_env["randomization"]["friction"],
                      "stairs_scene": {k: v for k, v in stairs_scene().items() if k != "lanes"}},
@@ -437,6 +452,8 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
         results["representation"] = {**aggregate_representation(rep_runs), "per_run": rep_runs}
     if flat_runs:
         results["flat"] = {k: mean_std([run[k] for run in flat_runs]) for k in flat_runs[0]}
+    if rec_runs:
+        results["recovery"] = recovery.recovery_cells(rec_runs)
     if grid_runs:
         grid = []
         for i, ln in enumerate(lanes):
@@ -455,22 +472,6 @@ def evaluate_checkpoint(path: str, runs: int = 5, agents: int = 150, policy: str
                              "us_per_robot_physics_step": round(1e6 * bar.wall_s[k] / max(1, n * cfg_env["sim"]["decimation"]), 2)}
                          for k, n in bar.robot_steps.items()}
     return results, probe_runs
-
-
-def export_checkpoint(path: str, out_dir: str, log=print) -> list:
-    """--export: export.export_policy for the checkpoint at `path` (policy.pt, policy.json, robot_trained.xml)."""
-    import export
-    cfg, agent, ckpt = load_agent(path)
-    c = copy.deepcopy(cfg["env"])
-    c["terrain"]["mode"] = "flat"  # only the layouts and actuation are read; flat builds fastest
-    env = make_env(c, 1, 0, ckpt)
-    try:
-        files = export.export_policy(cfg, agent, ckpt, env, out_dir)
-    except ValueError as e:
-        raise EvalError(str(e)) from None
-    log(f"exported {out_dir}/: {', '.join(files)} ({ckpt['variant']}, input (B, {env.history_len}, {env.num_obs}) "
-        f"-> action (B, {env.num_actions}))")
-    return files
 
 
 # ----------------------------------------------------------------------------------------------
@@ -540,7 +541,8 @@ def _results_for(path: str, out_dir: str, a, log) -> dict:
         return read_results(path)
     res, probes = evaluate_checkpoint(path, a.runs, a.agents, a.policy, a.seed, a.noise, a.randomize, a.set,
                                       log, risers=a.risers, probe_only=a.probe_only, flat_only=a.flat_only,
-                                      treads=a.treads, quick=a.quick, progress=not a.no_progress)
+                                      treads=a.treads, quick=a.quick, progress=not a.no_progress,
+                                      recovery_only=a.recovery_only)
     files = write_outputs(out_dir, res, probes, a.save_latents)
     log(f"wrote {out_dir}/: " + ", ".join(files))
     return res
@@ -583,6 +585,9 @@ def main(argv=None) -> int:
     p.add_argument("--flat-only", action="store_true",
                    help="only the flat-ground tracking test (v_x and omega_z tracking of max, falls); the same "
                         "numbers as the full evaluation's flat-ground section")
+    p.add_argument("--recovery-only", action="store_true",
+                   help="only the stand-up test: robots start lying in each of §IV-A's four states (front, back, "
+                        "either side) and must be upright for 1 s within 5 s")
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="the training's observation noise (default on: without noise or --randomize every robot of a "
                         "lane is the same trajectory, and 150 robots are one sample); --no-noise turns it off")
@@ -604,13 +609,14 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.runs is not None and a.runs < 1 or a.agents is not None and a.agents < 1:
         p.error("--runs and --agents must be >= 1")
-    for flag, given in (("--probe-only", a.probe_only), ("--flat-only", a.flat_only)):
+    for flag, given in (("--probe-only", a.probe_only), ("--flat-only", a.flat_only),
+                        ("--recovery-only", a.recovery_only)):
         if given and a.risers:
             p.error(f"--risers sets Table II's stairs grid, which {flag} does not run")
-    if a.probe_only and a.flat_only:
-        p.error("--probe-only and --flat-only exclude each other")
-    if a.flat_only and a.save_latents:
-        p.error("--save-latents stores the probe's latents, which --flat-only does not run")
+    if a.probe_only + a.flat_only + a.recovery_only > 1:
+        p.error("--probe-only, --flat-only and --recovery-only exclude each other")
+    if (a.flat_only or a.recovery_only) and a.save_latents:
+        p.error("--save-latents stores the probe's latents, which --flat-only and --recovery-only do not run")
     a.runs = a.runs or (1 if a.quick else 5)
     a.treads = QUICK["treads_m"] if a.quick else None
     if a.hop_mix is not None and not a.reference_hop:
@@ -661,7 +667,7 @@ def main(argv=None) -> int:
             hop_check.reference_hop_report(a, log)
             actions = True
         if a.export:
-            export_checkpoint(a.checkpoint, a.export, log)
+            export.export_checkpoint(a.checkpoint, a.export, log)
             actions = True
         if a.video:
             video.render_video(a.video, a.checkpoint, a.policy, a.seed, overrides=a.set, log=log)

@@ -178,3 +178,19 @@ def export_policy(cfg: dict, agent, ckpt: dict, env, out_dir: str) -> list:
     with open(os.path.join(out_dir, "policy.json"), "w") as f:
         json.dump(spec, f, indent=1)
     return ["policy.pt", "policy.json", "robot_trained.xml"]
+
+
+def export_checkpoint(path: str, out_dir: str, log=print) -> list:
+    """evaluate.py --export: export_policy for the checkpoint at `path` (policy.pt, policy.json, robot_trained.xml)."""
+    import evaluate
+    cfg, agent, ckpt = evaluate.load_agent(path)
+    c = copy.deepcopy(cfg["env"])
+    c["terrain"]["mode"] = "flat"  # only the layouts and actuation are read; flat builds fastest
+    env = evaluate.make_env(c, 1, 0, ckpt)
+    try:
+        files = export_policy(cfg, agent, ckpt, env, out_dir)
+    except ValueError as e:
+        raise evaluate.EvalError(str(e)) from None
+    log(f"exported {out_dir}/: {', '.join(files)} ({ckpt['variant']}, input (B, {env.history_len}, {env.num_obs}) "
+        f"-> action (B, {env.num_actions}))")
+    return files

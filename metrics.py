@@ -319,6 +319,42 @@ class SuccessDetector:
         return self.outcome == OUTCOME_RUNNING
 
 
+class RecoveryDetector:
+    """Tracks the stand-up trial of each robot (recovery.py): success once it has been upright for `hold_steps`
+    consecutive policy steps, the last of them within `limit_steps` of the start; failure at the limit, or where
+    its episode ends first (an unstable simulation). Once decided, an outcome never changes."""
+
+    def __init__(self, n: int, hold_steps: int, limit_steps: int):
+        self.hold_steps, self.limit_steps = max(1, int(hold_steps)), int(limit_steps)
+        self.success = np.zeros(n, bool)
+        self.decided = np.zeros(n, bool)
+        self.upright_from = np.full(n, -1, np.int64)    # the step its held upright pose began (successes)
+        self._streak = np.zeros(n, np.int64)
+        self.steps = 0
+
+    def update(self, upright, done) -> None:
+        """Feed one policy step: (N,) bool upright at its end, and the env's done."""
+        upright = np.asarray(upright, bool).ravel()
+        done = np.asarray(done, bool).ravel()
+        self.steps += 1
+        open_ = ~self.decided
+        self._streak = np.where(open_ & upright & ~done, self._streak + 1, 0)
+        ok = open_ & (self._streak >= self.hold_steps)
+        self.success[ok] = True
+        self.upright_from[ok] = self.steps - self.hold_steps
+        self.decided |= ok | (open_ & (done | (self.steps >= self.limit_steps)))
+
+    @property
+    def finished(self) -> bool:
+        """True once every robot has an outcome."""
+        return bool(self.decided.all())
+
+    @property
+    def active(self) -> np.ndarray:
+        """(N,) bool: robots still in their undecided trial."""
+        return ~self.decided
+
+
 def detect_success(base_x, done, time_outs, goal_x, time_limit_steps, off_lane=None) -> np.ndarray:
     """Outcome codes (N,) for time-major (T, N) trajectories; see SuccessDetector."""
     base_x = np.asarray(base_x, dtype=np.float64)

@@ -43,6 +43,8 @@ PROTOCOL = {
     },
     # Flat-ground tracking: training commands, one 20 s episode per robot.
     "flat": {"episode_s": 20.0},
+    # Stand-up test (§IV-A's four fallen starts, recovery.py): upright held hold_s within limit_s of the start.
+    "recovery": {"states": ["front", "back", "left", "right"], "hold_s": 1.0, "limit_s": 5.0},
     # Representation probe (Table I, PCA figure).
     "probe": {"risers_m": [round(0.02 * k, 2) for k in range(11)], "tread_m": 0.30, "num_steps": 10,
               "start_before_first_riser_m": 0.3, "window_before_first_riser_m": 0.5,
@@ -303,7 +305,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
                    + (f"; **{quick_label(r)}: not the paper's protocol (5 runs x 150 robots, 3 treads)**"
                       if quick_label(r) else "")
                    + ("; representation probe only (--probe-only)" if pr.get("probe_only") else "")
-                   + ("; flat-ground test only (--flat-only)" if pr.get("flat_only") else ""))
+                   + ("; flat-ground test only (--flat-only)" if pr.get("flat_only") else "")
+                   + ("; stand-up test only (--recovery-only)" if pr.get("recovery_only") else ""))
     out += ["", "Mean ± std over runs (std omitted for a single run). Paper columns: the published numbers "
             "(paper_results.json); protocol in docs/choices.md.", ""]
 
@@ -312,8 +315,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
         out += _representation_tables(probed, paper)
 
     full = _with_stairs(results_list)
-    if not full:
-        out += _flat_table(results_list) + [""]   # a --flat-only result holds nothing else
+    if not full:   # a --flat-only or --recovery-only result holds nothing else
+        out += _flat_table(results_list) + [""] + _recovery_table(results_list)
         return "\n".join(out)
     risers = _common_risers(full)
     paper_risers = [h / 100 for h in paper.get("table2", {}).get("risers_cm", [])]
@@ -333,6 +336,8 @@ def tables_markdown(results_list: list, paper: dict) -> str:
 
     flat = _flat_table(results_list)
     out += [""] + flat if flat else []
+    rec = _recovery_table(results_list)
+    out += [""] + rec if rec else []
 
     out += ["", "## Table V style scenes (simulated; the paper's were on the real robot, 5 trials)", "",
             "| Scene | Method | Riser (cm) | Friction | Command (m/s) | Success (%) | E_smooth ↓ | E_acc ↓ | E_engy ↓ "
@@ -419,6 +424,22 @@ def _flat_table(results_list: list) -> list:
         out.append(f"| {_name(r)} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
                    f"{_fmt(f['fell'], 1)} |")
     return out
+
+
+def _recovery_table(results_list: list) -> list:
+    """Lines of the stand-up table (§IV-A's fallen starts), a row per result and state."""
+    rows = [r for r in results_list if "recovery" in r]
+    if not rows:
+        return []
+    p = PROTOCOL["recovery"]
+    out = [f"## Standing up from a fall (upright held {p['hold_s']:g} s within {p['limit_s']:g} s; not a table of "
+           "the paper)", "", "| Method | Start | Success (%) ↑ | Time to upright (s) | Robots per run |",
+           "|---|---|---|---|---|"]
+    for r in rows:
+        for state, c in r["recovery"].items():
+            out.append(f"| {_name(r)} | {state} | {_fmt(c['success'], 1)} | {_fmt(c['time_to_upright_s'], 2)} | "
+                       f"{c['robots_per_run']} |")
+    return out + [""]
 
 
 def _plt():

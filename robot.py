@@ -32,6 +32,14 @@ def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v * (2 * w * w - 1) - np.cross(u, v) * 2 * w + u * 2 * np.sum(u * v, axis=1, keepdims=True)
 
 
+def quat_from_euler(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions, w first, of the rotations yaw (about z) after pitch (about y) after roll (about x)."""
+    cr, sr, cp, sp = np.cos(roll / 2), np.sin(roll / 2), np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+
+
 def yaw_of(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q.T
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

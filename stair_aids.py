@@ -51,6 +51,8 @@ class StairAids:
         if where not in ("stairs_up", "everywhere"):
             raise ConfigError(f"env.rewards.stepping_aids_where must be stairs_up or everywhere, got '{where}'")
         self.aid_tiles = self.on_stairs_up | (where == "everywhere")
+        # the stall rule watches the robots that have stairs to stop in front of: not the flat field's in stairs mode
+        self.stall_watched = env.on_lane if env.terrain.mode == "stairs" else np.ones(N, bool)
         # a term weighted 0 is not computed (env.reward_terms): keep the climb_best ratchet only while it pays
         self.climb_on = cfg["rewards"]["scales"]["stairs_climb"] != 0.0
         self.wheel_air_time = np.zeros((N, 2))      # s each wheel has been off the ground, 0 in contact
@@ -204,7 +206,9 @@ class StairAids:
             return
         dist = np.linalg.norm(env.base_pos[:, :2] - self.stall_anchor, axis=1)
         moved = dist >= t["stall_distance"]
-        restart = moved | (np.abs(env.commands[:, 0]) <= 0.1)
+        # a robot told to stand, one down (lying is the down rule's: termination.down_time_s) and the flat field's
+        # (told to stand or to turn on the spot, they were ended as stalled) restart the timer
+        restart = moved | (np.abs(env.commands[:, 0]) <= 0.1) | ~self.stall_watched | env.is_down()
         self.stall_anchor[restart] = env.base_pos[restart, :2]
         self.stall_timer = np.where(restart, 0.0, self.stall_timer + env.dt)
 

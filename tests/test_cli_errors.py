@@ -36,6 +36,12 @@ def cases(tmp, ckpt):
         ("train.py", [*TINY, "--set", "runner.num_envs=1.5", "--run-dir", fresh], "runner.num_envs=1.5: expected an integer"),
         ("train.py", [*TINY, "--set", "env.episode_length_s=abc", "--run-dir", fresh],
          "env.episode_length_s='abc': expected a number"),
+        *[("train.py", [*TINY, "--set", f"env.init.fallen_prob={v}", "--run-dir", fresh], line) for v, line in (
+            ("-0.1", "env.init.fallen_prob=-0.1: must lie in [0.0, 1.0]"),
+            ("1.5", "env.init.fallen_prob=1.5: must lie in [0.0, 1.0]"),
+            ("abc", "env.init.fallen_prob='abc': expected a number"))],
+        ("train.py", [*TINY, "--set", "env.init.fallen_states=[front,sideways]", "--run-dir", fresh],
+         "env.init.fallen_states=['front', 'sideways']: expected a non-empty list of front, back, left, right"),
         ("train.py", [*TINY, "--iterations", "0", "--run-dir", fresh], "--iterations must be a positive integer, got 0"),
         ("train.py", [*TINY, "--iterations", "1", "--run-dir", os.path.join(a_file, "run")], "a_file is a file, not a folder"),
         ("train.py", ["--plot", os.path.dirname(os.path.dirname(ckpt)), "--out", os.path.join(a_file, "c.png")],

@@ -216,8 +216,8 @@ def test_state_dict_keys_are_the_checkpoint_format():
         "commands", "actions", "last_actions", "last_last_actions", "last_joint_vel", "last_base_vel_w", "torques",
         "episode_step", "command_timer", "heading_cmd", "episode_sums", "commanded_distance", "obs_history",
         "friction", "restitution", "added_mass", "com_offset", "motor_strength", "kp_factor", "kd_factor",
-        "terrain_level", "env_origins", "_expected_time", "wheel_air_time", "stall_anchor", "stall_timer",
-        "climb_best", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
+        "terrain_level", "env_origins", "_expected_time", "down_steps", "start_state", "stood_up",
+        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
     state["stall_timer"][:] = 0.5               # state_dict holds copies
     e.load_state_dict(state)
     assert e.stall_timer.tolist() == [0.5, 0.5]
@@ -583,6 +583,131 @@ def test_observation_noise_does_not_shift_with_other_robots_resets():
             rows.append(e.step(np.zeros((3, 8), np.float32))[0]["obs"][1])
         runs.append(np.array(rows))
     assert e.cfg["observation"]["noise"]["enabled"] and np.array_equal(*runs)
+
+
+# -- §IV-A's fallen starts and recoverable falls -----------------------------------------------
+FALLEN = ("env.init.fallen_prob=1.0", "env.init.fallen_offset=0.0", "env.randomization.enabled=false",
+          "env.observation.noise.enabled=false")
+# projected gravity (base frame) of each state: on its front the nose (+x) points down, on its left side +y does
+GRAVITY_OF = {"front": (1.0, 0.0, 0.0), "back": (-1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0), "right": (0.0, -1.0, 0.0)}
+
+
+def _contacts_now(e, i):
+    """MuJoCo's contacts of robot i in its current state (a fresh mj_forward of its simulation)."""
+    d = e.batch.get_data(i)
+    mujoco.mj_forward(e.model, d)
+    return d.ncon
+
+
+@pytest.mark.parametrize("state", list(GRAVITY_OF))
+@pytest.mark.parametrize("terrain", [FLAT, ("env.terrain.mode=stairs",), ()])   # flat, a stairs lane, every tile
+def test_a_fallen_start_lies_in_its_state_and_touches_nothing(state, terrain):
+    n = 7 if not terrain else 2                       # the curriculum: one robot per column (7 types)
+    e = make_env(n, overrides=(*terrain, *FALLEN, f"env.init.fallen_states=[{state}]"),
+                 lanes=[LANE, dict(LANE, riser=0.20)])
+    e.reset()
+    assert e.projected_gravity == pytest.approx(np.tile(GRAVITY_OF[state], (n, 1)), abs=1e-9)
+    assert (e.start_state == 0).all() and not e.is_upright().any()
+    for i in range(n):
+        assert _contacts_now(e, i) == 0               # no geom in penetration, nor touching
+    for _ in range(25):                               # it comes to rest on the ground within 0.5 s, not ended
+        _, _, done, _ = e.step(np.zeros((n, 8), np.float32))
+        assert not done.any()
+    assert all(_contacts_now(e, i) > 0 for i in range(n)) and e.is_down().all()
+
+
+def test_the_pose_offset_perturbs_roll_and_pitch_only_so_far():
+    e = make_env(64, overrides=(*FLAT, "env.init.fallen_prob=1.0", "env.init.fallen_offset=0.3"))
+    e.reset()
+    g = np.abs(e.projected_gravity)
+    main = g[np.arange(64), g[:, :2].argmax(1)]       # the axis that points down: |cos| of the offsets >= cos 0.3 ^ 2
+    assert (main >= np.cos(0.3) ** 2 - 1e-9).all() and (main < 1 - 1e-4).any()
+    assert set(e.start_state.tolist()) == {0, 1, 2, 3}        # all four states drawn
+
+
+def test_fallen_prob_is_the_share_of_fallen_starts_and_zero_draws_nothing():
+    e = make_env(2000, overrides=(*FLAT, "env.init.fallen_prob=0.25"))
+    e.reset()
+    assert np.mean(e.start_state >= 0) == pytest.approx(0.25, abs=0.03)
+    a, b = (make_env(6, seed=3, overrides=(*FLAT, "env.init.fallen_prob=0.0", f"env.termination.down_time_s={t}"))
+            for t in (0.0, 5.0))
+    a.reset(), b.reset()
+    assert np.array_equal(a._qpos, b._qpos) and (a.start_state == -1).all()
+
+
+def test_a_robot_lying_still_is_ended_only_after_down_time_and_unstable_and_timeout_still_end():
+    e = make_env(3, overrides=(*FLAT, *FALLEN, "env.termination.down_time_s=1.0", "env.episode_length_s=3.0"))
+    e.reset()
+    zero = np.zeros((3, 8), np.float32)
+    for t in range(49):                                # down for 0.98 s: not ended
+        _, _, done, _ = e.step(zero)
+        assert not done.any(), t
+    _, _, done, info = e.step(zero)                    # 1.0 s down: ended, not a time-out
+    assert done.all() and not info["time_outs"].any()
+    # the time-out and an unstable simulation end an episode whatever the down timer
+    long = make_env(2, overrides=(*FLAT, *FALLEN, "env.termination.down_time_s=100.0", "env.episode_length_s=0.5"))
+    long.reset()
+    for t in range(25):
+        if t == 3:
+            long._qvel[1, 0] = 1e6                     # robot 1 blows up
+        _, _, done, info = long.step(np.zeros((2, 8), np.float32))
+        if t == 3:
+            assert done.tolist() == [False, True] and info["unstable"][1]
+    assert done[0] and info["time_outs"][0]
+
+
+def test_no_contact_bodies_ends_on_tilt_alone():
+    # lying on its side with a tilt limit it cannot reach (|g_xy| <= 1): only its base's contact can end it
+    for bodies, ends in (("[]", False), ("[base, abad_L, abad_R]", True)):
+        e = make_env(2, overrides=(*FLAT, *FALLEN, "env.init.fallen_states=[left]", "env.termination.max_tilt=1.5",
+                                   f"env.termination.contact_bodies={bodies}", "env.termination.down_time_s=0.1"))
+        e.reset()
+        ended = np.zeros(2, bool)
+        for _ in range(30):
+            ended |= e.step(np.zeros((2, 8), np.float32))[2]
+        assert ended.tolist() == [ends, ends]
+    with pytest.raises(C.ConfigError, match="no body 'tail'"):
+        make_env(1, overrides=(*FLAT, "env.termination.contact_bodies=[base, tail]"))
+    with pytest.raises(C.ConfigError, match="down_time_s > 0"):
+        make_env(1, overrides=(*FLAT, "env.init.fallen_prob=0.5", "env.termination.down_time_s=0.0"))
+
+
+def test_lying_still_pays_less_than_standing_still_under_any_command():
+    """Table III's terms on two robots held still, one lying on its side and one standing: lying pays the tracking
+    kernels a standing robot gets and loses the orientation penalty (-10 |g_xy| per s), whatever the command."""
+    e = make_env(2, overrides=(*FLAT, *FALLEN, "env.init.fallen_states=[left]"))
+    e.reset()
+    e._qpos[1] = e.qpos_home + np.r_[e._qpos[1, :2], np.zeros(e.model.nq - 2)] * 0   # robot 1 upright at home
+    e._qpos[1, :2] = e.base_pos[1, :2]
+    e.batch.forward()
+    e._refresh_state()
+    assert not e.is_upright()[0] and e.is_upright()[1]
+    for vx, wz in ((0.0, 0.0), (0.5, 0.0), (0.0, 0.3), (-0.6, -0.3)):
+        e.commands[:] = (vx, wz)
+        per_s = {n: fn() * e.reward_scales[n] for n, fn in zip(e.reward_terms, e._reward_fns)}
+        total = sum(per_s.values())
+        assert total[0] < total[1] - 9.0, (vx, wz)          # at least 9 of the 10 per s that lying costs
+        assert per_s["orientation"][0] == pytest.approx(-10.0, abs=1e-6)
+
+
+def test_the_stall_rule_leaves_the_flat_field_and_a_lying_robot_alone():
+    over = ("env.terrain.mode=stairs", "env.terrain.stairs.flat_field_columns=1", "env.termination.stall_time_s=0.5",
+            "env.init.fallen_prob=0.0", "env.randomization.enabled=false", "env.commands.lin_vel_x=[0.5,0.5]",
+            "env.commands.heading=[0.0,0.0]")
+    e = make_env(2, overrides=over, lanes=[LANE])      # robot 0 on the lane, robot 1 on the field, both told 0.5 m/s
+    e.reset()
+    for _ in range(30):                                # held in place by zeroing the base's velocity each step
+        e._qvel[:, :6] = 0.0
+        e._qpos[:, :2] = e.env_origins[:, :2]
+        e.aids.after_physics()
+    assert e.aids.stalled().tolist() == [True, False]
+    e.aids.reset(np.arange(2))
+    e._qpos[0, 3:7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)      # robot 0 on its side: down
+    e.batch.forward()
+    e._refresh_state()
+    for _ in range(30):
+        e.aids.after_physics()
+    assert not e.aids.stalled().any()
 
 
 def test_stairs_heightfield_geometry_collides_with_the_height_map():

@@ -21,7 +21,7 @@ import metrics  # noqa: E402
 import report  # noqa: E402
 
 RESULT_KEYS = {"format_version", "checkpoint", "variant", "method", "method_label", "paper_key", "iteration",
-               "policy", "robot", "protocol", "success", "table5", "flat", "representation", "wall_time_s"}
+               "policy", "robot", "protocol", "success", "table5", "flat", "representation", "recovery", "wall_time_s"}
 CELL_KEYS = {"success", "success_per_run", "fell", "stalled", "left_lane", "e_smooth", "e_acc", "e_engy",
              "time_to_goal_s", "robots_per_run"}
 
@@ -162,6 +162,47 @@ def test_flat_only_gives_the_full_runs_flat_section_and_mixes_in_compare(trained
                        (["--save-latents"], "--flat-only does not run")):
         r = _run(["evaluate.py", trained_ckpt, "--quick", "--flat-only", *extra, "--out", str(tmp_path / "o")])
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (extra, r.stderr)
+
+
+def test_recovery_only_gives_the_full_runs_stand_up_section(trained_ckpt, quick_out, tmp_path):
+    out = tmp_path / "rec"
+    r = _run(["evaluate.py", trained_ckpt, "--quick", "--recovery-only", "--out", str(out)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert set(os.listdir(out)) == {"results.json", "tables.md"}
+    res = json.loads((out / "results.json").read_text())
+    assert not {"success", "table5", "flat", "representation"} & set(res) and res["protocol"]["recovery_only"]
+    assert list(res["recovery"]) == ["front", "back", "left", "right"]
+    assert all(c["robots_per_run"] == 16 and 0.0 <= c["success"]["mean"] <= 100.0 for c in res["recovery"].values())
+    full = json.loads((quick_out / "results.json").read_text())
+    assert res["recovery"] == full["recovery"]        # its own seeds: alone it gives the full evaluation's numbers
+    md = (out / "tables.md").read_text()
+    assert "## Standing up from a fall" in md and md.count("| Ours [quick, n = 16] | ") == 4
+    r = _run(["evaluate.py", trained_ckpt, "--quick", "--recovery-only", "--flat-only", "--out", str(tmp_path / "o")])
+    assert r.returncode == 2 and "exclude each other" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_recovery_rule_on_scripted_robots():
+    """Two robots start lying on their backs: robot 0 is left lying, robot 1 is placed upright at its home pose and
+    held there; only robot 1 stands up, 1 s after it was placed (the trial's first step)."""
+    import recovery
+    cfg = C.load_config(None)
+    c = recovery.recovery_env_cfg(cfg["env"], "back")
+    env = E.WheelLeggedEnv(c, 2, seed=0)
+    env.reset()
+    det = metrics.RecoveryDetector(2, hold_steps=50, limit_steps=recovery.recovery_steps(env.dt))
+    home = env.qpos_home.copy()
+    home[:2] = env.base_pos[1, :2]
+    while not det.finished:
+        env._qpos[1], env._qvel[1] = home, 0.0          # held upright
+        env.batch.forward(ids=[1])
+        _, _, done, _ = env.step(np.zeros((2, 8), np.float32))
+        det.update(env.is_upright(), done)
+    assert det.success.tolist() == [False, True] and det.upright_from[1] == 0 and det.steps == 250
+    # a robot upright for 0.98 s when the 5 s run out has failed; one whose episode ends first has too
+    d = metrics.RecoveryDetector(2, hold_steps=50, limit_steps=250)
+    for t in range(250):
+        d.update([t >= 201, t < 40], [False, t == 39])
+    assert d.success.tolist() == [False, False] and d.finished
 
 
 def _rollout_histories(ckpt_path, steps=40):
