@@ -8,6 +8,7 @@ import zipfile
 import numpy as np
 import torch
 
+from config import upgrade_config
 from dynawm import Agent, DynaWM, variant_name   # imports run train.py / evaluate.py -> checkpoint -> dynawm
 
 FORMAT_VERSION = 1
@@ -136,7 +137,7 @@ def load_networks(agent: Agent, ckpt: dict, skip: tuple = ()) -> None:
 
 def build_agent(ckpt: dict, device="cpu") -> Agent:
     """The Agent a checkpoint describes, with its weights and normalizer stats loaded."""
-    cfg = ckpt["config"]
+    cfg = upgrade_config(ckpt["config"])[0]     # keys added since it was written: config.LEGACY_VALUES
     num_obs = sum(k for _, k in ckpt["obs_layout"])
     num_priv = sum(k for _, k in ckpt["privileged_layout"])
     agent = Agent(cfg, num_obs, num_priv, cfg["env"]["observation"]["history_len"], ckpt["num_actions"])

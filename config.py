@@ -61,7 +61,7 @@ BOUNDS = {
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
                                            "num_steps")},
     **{f"runner.{k}": _ONE_UP for k in ("num_envs", "iterations", "save_interval", "pc_corr_samples")},
-    **{f"runner.{k}": _NONNEG for k in ("pc_corr_interval", "torch_threads")},
+    **{f"runner.{k}": _NONNEG for k in ("pc_corr_interval", "torch_threads", "check_interval")},
     "runner.max_wall_min": _POS,
     **{f"env.{k}": _POS for k in ("sim.dt", "episode_length_s", "commands.resample_time_s", "terrain.tile_size",
                                   "terrain.horizontal_scale", "terrain.stairs.horizontal_scale",
@@ -207,6 +207,9 @@ LEGACY_VALUES = {
     "env.init.fallen_states": CURRENT,        # unused when fallen_prob is 0
     "env.init.fallen_offset": CURRENT,
     "env.termination.down_time_s": 0.0,       # a fall ended the episode at once
+    "runner.check_interval": 0,               # no in-training check
+    "policy.student_encoder_type": "mlp",     # the flattened-history MLP
+    "policy.tcn": CURRENT,                    # unused with an mlp student encoder
 }
 
 

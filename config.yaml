@@ -189,6 +189,10 @@ policy:
   normalize_latent: true      # L2-normalize zᵗ and zˢ; not in the paper (CTS re-implementations)
   teacher_encoder: [128, 64]  # E_θᵗ hidden widths, s_t -> zᵗ
   student_encoder: [128, 64]  # E_θˢ hidden widths, o_{t:t-H} (flattened) -> zˢ; E_θ̂ˢ is a copy
+  student_encoder_type: mlp   # mlp: the layers above on the flattened history | tcn: per-step Dense, then 1-D
+                              # convolutions over time (RMA's adaptation module; for long histories, docs/choices.md)
+  tcn: {embed: 32, layers: [[32, 8, 4], [32, 5, 1], [32, 5, 1]]}   # tcn: embedding width; (channels, kernel, stride)
+                              # per convolution, RMA's for H = 50 (at least 26 steps)
   actor: [128, 64, 32]        # hidden widths of the actor on [z, o_t]
   critic: [128, 64, 32]       # hidden widths of the privileged critic on s_t
   predictor: [64]             # q_ξ hidden widths, zˢ -> latent (BYOL predictor)
@@ -212,6 +216,8 @@ runner:
   save_interval: 50           # iterations between checkpoints (the last one is always saved)
   pc_corr_interval: 25        # iterations between student/teacher PC-correlation logs (needs evaluate.py)
   pc_corr_samples: 4096       # rollout samples used for the PC-correlation
+  check_interval: 250         # iterations between in-training checks of teacher and student (checks.py: 12 / 16 cm box
+                              # stairs on 26 / 32 cm treads, flat ground under Table IV's commands); 0 = none
   profiles:                   # --profile NAME applies NAME's overrides before --set
     paper:                    # the paper's setting (§IV): 4000 envs, 3000 teachers / 1000 students, CTS sizes
       - runner.num_envs=4000

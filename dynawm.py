@@ -24,7 +24,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from networks import Actor, Critic, Encoder, RunningNorm, WorldModel, mlp, WORLD_MODELS
+from networks import Actor, Critic, Encoder, RunningNorm, WorldModel, mlp, student_encoder, WORLD_MODELS
 from stair_aids import HopAids
 
 METHODS = ("dynawm", "cts", "rma", "robust")
@@ -85,7 +85,7 @@ class Agent(nn.Module):
         self.priv_norm = RunningNorm(num_privileged, pol["obs_clip"]) if not self.ppo_on_history else None
         self.teacher_encoder = (Encoder(num_privileged, pol["teacher_encoder"], lat, act, unit)
                                 if not self.ppo_on_history else None)                             # E_θᵗ
-        self.student_encoder = (Encoder(num_obs * history_len, pol["student_encoder"], lat, act, unit)
+        self.student_encoder = (student_encoder(pol, num_obs, history_len, lat)
                                 if self.method != "rma" else None)                               # E_θˢ
         self.target_encoder = self.predictor = None
         if self.momentum:

@@ -715,6 +715,12 @@ class WheelLeggedEnv:
     def stairs_end_x(self):
         return self.terrain.lane_end_x[self.terrain_type]
 
+    def risers_passed(self) -> np.ndarray:
+        """(N,) risers of its lane that both wheels' centres are past (a wheel centre past a riser's x stands on
+        that tread or beyond: it cannot be inside the step); 0 off the lanes."""
+        x = self.wheel_pos_w[:, :, 0].min(1)
+        return (self.terrain.riser_x[self.terrain_type] < x[:, None]).sum(1)
+
     _STATE_ARRAYS = ("commands", "actions", "last_actions", "last_last_actions", "last_joint_vel",
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",

@@ -230,9 +230,11 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
     window_lo = env.stairs_start_x - p["motion_window_before_m"]
     det = SuccessDetector(goal, limit)
     motion = MotionAccumulator(n)
+    passed = np.zeros(n, np.int64)            # the most risers a robot's both wheels were past before its outcome
     while not det.finished:
         active = det.active
         obs, _, done, info = env.step(act(obs, active), active=active)   # decided robots stand frozen: no physics
+        passed = np.where(active & ~done, np.maximum(passed, env.risers_passed()), passed)
         x = env.base_pos[:, 0]
         in_window = active & ~done & (x >= window_lo) & (x < goal)
         motion.update(env.joint_pos, env.torques, env.joint_vel, env.base_lin_acc, in_window)
@@ -241,7 +243,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
             on_step(env)
         if progress is not None:
             progress.step(active.sum())
-    return {"lane": env.terrain_type.copy(), "outcome": det.outcome.copy(),
+    return {"lane": env.terrain_type.copy(), "outcome": det.outcome.copy(), "risers_passed": passed,
             "time_s": det.decided_step * env.dt, "motion": motion.result()}
 
 
@@ -615,8 +617,9 @@ def main(argv=None) -> int:
             p.error(f"--risers sets Table II's stairs grid, which {flag} does not run")
     if a.probe_only + a.flat_only + a.recovery_only > 1:
         p.error("--probe-only, --flat-only and --recovery-only exclude each other")
-    if (a.flat_only or a.recovery_only) and a.save_latents:
-        p.error("--save-latents stores the probe's latents, which --flat-only and --recovery-only do not run")
+    for flag, given in (("--flat-only", a.flat_only), ("--recovery-only", a.recovery_only)):
+        if given and a.save_latents:
+            p.error(f"--save-latents stores the probe's latents, which {flag} does not run")
     a.runs = a.runs or (1 if a.quick else 5)
     a.treads = QUICK["treads_m"] if a.quick else None
     if a.hop_mix is not None and not a.reference_hop:

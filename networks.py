@@ -81,6 +81,44 @@ class Encoder(nn.Module):
         return F.normalize(z, dim=-1) if self.normalize else z
 
 
+class TemporalEncoder(nn.Module):
+    """E_θˢ over a long history (policy.student_encoder_type: tcn; not in the paper, which gives no encoder): each
+    step's o_t through a Dense embedding, then 1-D convolutions over time, flattened, then Dense to the latent
+    (RMA's adaptation module: a 32-d embedding, kernel / stride 8 / 4, 5 / 1, 5 / 1 over 50 steps); optionally
+    L2-normalized as Encoder. Input (N, H, D), oldest first."""
+
+    def __init__(self, num_obs: int, history_len: int, embed: int, layers: list, latent_dim: int, act: str,
+                 normalize: bool):
+        super().__init__()
+        self.embed = nn.Sequential(nn.Linear(num_obs, embed), activation(act))
+        convs, channels, length = [], embed, history_len
+        for ch, kernel, stride in layers:
+            length = (length - kernel) // stride + 1
+            if length < 1:
+                raise ValueError(f"policy.tcn.layers={layers}: env.observation.history_len={history_len} is too "
+                                 "short for these kernels and strides")
+            convs += [nn.Conv1d(channels, ch, kernel, stride), activation(act)]
+            channels = ch
+        self.convs = nn.Sequential(*convs)
+        self.head = nn.Linear(channels * length, latent_dim)
+        self.normalize = normalize
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.embed(x).transpose(1, 2)                     # (N, embed, H): time is the convolution's axis
+        z = self.head(self.convs(h).flatten(1))
+        return F.normalize(z, dim=-1) if self.normalize else z
+
+
+def student_encoder(pol: dict, num_obs: int, history_len: int, latent_dim: int) -> nn.Module:
+    """E_θˢ of policy.student_encoder_type: 'mlp' (Encoder on the flattened history) or 'tcn' (TemporalEncoder)."""
+    kind, act, unit = pol["student_encoder_type"], pol["activation"], pol["normalize_latent"]
+    if kind == "mlp":
+        return Encoder(num_obs * history_len, pol["student_encoder"], latent_dim, act, unit)
+    if kind == "tcn":
+        return TemporalEncoder(num_obs, history_len, pol["tcn"]["embed"], pol["tcn"]["layers"], latent_dim, act, unit)
+    raise ValueError(f"policy.student_encoder_type={kind!r}: expected mlp or tcn")
+
+
 class Actor(nn.Module):
     """π_θ(a | z, o_t): Gaussian with a state-independent learned std (CTS/rsl_rl style)."""
 

@@ -161,6 +161,12 @@ def stairs_cell(runs: list, select) -> dict:
         cell[k] = mean_std([_nanmean(r["motion"][k][select(r)]) for r in runs])
     cell["time_to_goal_s"] = mean_std([_nanmean(np.where(r["outcome"] == OUTCOME_SUCCESS, r["time_s"], np.nan)
                                                 [select(r)]) for r in runs])
+    # where the failures stopped: risers both wheels had passed, pooled over runs (a histogram over 0..steps)
+    if all("risers_passed" in r for r in runs):
+        failed = np.concatenate([r["risers_passed"][select(r) & (r["outcome"] != OUTCOME_SUCCESS)] for r in runs])
+        cell["failures_risers_passed"] = {
+            "median": float(np.median(failed)) if failed.size else None,
+            "histogram": np.bincount(failed, minlength=int(failed.max(initial=0)) + 1).tolist()}
     cell["robots_per_run"] = int(select(runs[0]).sum())
     return cell
 
@@ -364,6 +370,7 @@ def tables_markdown(results_list: list, paper: dict) -> str:
             out.append(f"| {_name(r)} | {100 * h:.0f} | {_fmt(c['success'], 1)} | {_fmt(c['fell'], 1)} | "
                        f"{_fmt(c['stalled'], 1)} | {_fmt(c['left_lane'], 1)} | {_fmt(c['e_smooth'], 2, 'e')} | "
                        f"{_fmt(c['e_acc'], 2)} | {_fmt(c['e_engy'], 1)} |")
+    out += _risers_passed_table(full)
     out.append("")
     return "\n".join(out)
 
@@ -423,6 +430,21 @@ def _flat_table(results_list: list) -> list:
         f = r["flat"]
         out.append(f"| {_name(r)} | {_fmt(f['tracking_lin_vel'], 3)} | {_fmt(f['tracking_ang_vel'], 3)} | "
                    f"{_fmt(f['fell'], 1)} |")
+    return out
+
+
+def _risers_passed_table(full: list) -> list:
+    """Lines of the failures' risers passed per Table II cell: the first riser against the chain."""
+    cells = [(r, c) for r in full for c in r["success"]["grid"] if "failures_risers_passed" in c]
+    if not cells:
+        return []
+    out = ["", "## Where the failures stopped (risers both wheels had passed, all runs pooled)", "",
+           "| Method | Riser × step width | Failures | Median | Histogram (0, 1, 2, … risers) |", "|---|---|---|---|---|"]
+    for r, c in cells:
+        f = c["failures_risers_passed"]
+        median = "–" if f["median"] is None else f"{f['median']:g}"
+        out.append(f"| {_name(r)} | {100 * c['riser']:.0f} × {100 * c['tread']:.0f} cm | {sum(f['histogram'])} | "
+                   f"{median} | {' '.join(str(k) for k in f['histogram'])} |")
     return out
 
 

@@ -204,6 +204,8 @@ class Terrain:
         # elsewhere; the flat field's columns see flat ground everywhere. Min over neighbouring samples, as height_at.
         self._column_min2 = np.zeros((n_cols, nx - 1), np.float32)
         self._column_y = np.full((n_cols, 2), np.nan)      # y extent of each column's lane; NaN: no lane
+        # x of each lane's risers, +inf padded (and all +inf on the flat field): the risers a wheel has passed
+        self.riser_x = np.full((n_cols, max(ln["num_steps"] for ln in lanes)), np.inf)
         for i, (edges, tops, top_x, lane) in enumerate(profiles):
             y_half = lane_w / 2
             for k, (x0, top) in enumerate(zip(edges, tops)):
@@ -224,6 +226,7 @@ class Terrain:
             j0 = nb + int(round(i * lane_w / hs))
             self.heights[:, j0:j0 + int(round(lane_w / hs)) + 1] = prof[:, None]
             self._column_min2[i] = np.minimum(prof[:-1], prof[1:])
+            self.riser_x[i, :len(edges)] = edges
             self._column_y[i] = (i * lane_w, (i + 1) * lane_w)
             self.lane_start_x[i], self.lane_top_x[i] = edges[0], top_x
             self.origins[0, i] = (cfg["start_x"], self.lane_y[i], 0.0)

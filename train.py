@@ -28,6 +28,7 @@ import torch
 import yaml
 
 import checkpoint
+import checks
 import dynawm
 import schedule
 from config import ConfigError, apply_overrides, check_output_dir, load_config, upgrade_config
@@ -217,7 +218,8 @@ def pc_correlation_hook(agent, buf, max_samples: int) -> dict:
 def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
     """curves.png as the paper's training-curves figure: prediction loss, episode reward, terrain level
     (mean, and dashed the stairs-up tiles'), PC-correlation (teacher solid, student dashed); the student
-    group's episode reward is dashed beside the mean.
+    group's episode reward is dashed beside the mean; (e) the in-training check (checks.py), teacher solid and
+    student dashed, the top of 12 and 16 cm box stairs (mean over its two treads).
 
     `metrics_paths`: one metrics.csv, or several runs to overlay (one colour each, named by `labels`).
     """
@@ -238,12 +240,22 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
         pts = [p for p in pts if np.isfinite(p[1])]      # PC-corr is nan where every label is equal (flat)
         return [p[0] for p in pts], [p[1] for p in pts]
 
+    for rows in runs:      # the in-training check (checks.py): reach-the-top rate per riser, mean over its treads
+        for r in rows:
+            for key in [k for k in r if k.startswith("check_") and k.count("cm_") == 1]:
+                name = key.rsplit("_", 1)[0]                # check_<policy>_<riser>cm
+                cells = [r[k] for k in r if k.startswith(name + "_") and r[k] not in (None, "")]
+                if cells:
+                    r[name] = np.mean([float(v) for v in cells])
+
     from matplotlib.ticker import MaxNLocator
-    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    fig, axes = plt.subplots(1, 5, figsize=(22, 3.8))
     panels = [("(a) prediction loss L_pred", "L_pred (eq. 5)", [("loss_pred", "-")]),
               ("(b) episode reward", "episode return", [("ep_return", "-"), ("ep_return_student", "--")]),
               ("(c) terrain level", "curriculum level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
-              ("(d) PC-correlation (height)", "PC-Corr", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")])]
+              ("(d) PC-correlation (height)", "PC-Corr", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")]),
+              ("(e) check: top of box stairs", "success (%)", [(f"check_{p}_{h}cm", s) for p, s in
+                                                               (("teacher", "-"), ("student", "--")) for h in (12, 16)])]
     # stage boundaries of a scheduled run (metrics.csv's stage column; the first run's, when overlaid)
     bounds = [(int(a["iteration"]), b["stage"]) for a, b in zip(runs[0], runs[0][1:])
               if a.get("stage") and b.get("stage") and a["stage"] != b["stage"]]
@@ -527,6 +539,12 @@ class Run:
                 self.anneal.observe(row.get("stairs_climbed"))
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
+                if run["check_interval"] and it % run["check_interval"] == 0:
+                    t3 = time.perf_counter()
+                    row.update(checks.training_check(self.agent, cfg["env"], {
+                        "obs_layout": env.obs_layout, "privileged_layout": env.privileged_layout,
+                        "num_actions": env.num_actions}))
+                    row["check_s"] = round(time.perf_counter() - t3, 2)
                 self.log.write(row)
                 done = it
                 if bar is not None:

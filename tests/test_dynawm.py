@@ -11,7 +11,9 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import checkpoint as C  # noqa: E402
+import config as CFG  # noqa: E402
 import dynawm as D  # noqa: E402
+import networks as N  # noqa: E402
 import stair_aids as SA  # noqa: E402
 from config import load_config  # noqa: E402
 from networks import RunningNorm, WorldModel, DenseLNSwishBlock, PlainResBlock  # noqa: E402
@@ -543,3 +545,25 @@ def rollout_with_refs(ag, tr, env):
     buf = D.Rollout(ag, tr.alg["num_steps"], env.num_envs, A, "cpu")
     buf.ref_actions = torch.full((tr.alg["num_steps"], env.num_envs, A), float("nan"))
     return buf
+
+
+def test_the_temporal_student_encoder_reads_time_in_order_and_trains():
+    """policy.student_encoder_type tcn at H = 50 (RMA's layers): (N, 50, 30) -> (N, 32) unit latents; the output
+    depends on the order of the steps (a flattened MLP would too, a mean over time would not), the target encoder is
+    a copy, and a too-short history is refused in one line."""
+    cfg = CFG.load_config(None, ["policy.student_encoder_type=tcn"])
+    agent = D.Agent(cfg, 30, 40, 50, 8)
+    enc = agent.student_encoder
+    assert isinstance(enc, N.TemporalEncoder) and isinstance(agent.target_encoder, N.TemporalEncoder)
+    x = torch.randn(4, 50, 30)
+    z = enc(x)
+    assert z.shape == (4, 32) and torch.allclose(z.norm(dim=1), torch.ones(4), atol=1e-5)
+    assert not torch.allclose(enc(x.flip(1)), z, atol=1e-4)
+    assert enc.head.in_features == 32 * 3                 # 50 -> (50 - 8) // 4 + 1 = 11 -> 7 -> 3 steps
+    loss = (enc(x) - 1).square().mean()
+    loss.backward()
+    assert all(p.grad is not None for p in enc.parameters())
+    with pytest.raises(ValueError, match="history_len=20 is too short"):
+        D.Agent(cfg, 30, 40, 20, 8)
+    with pytest.raises(ValueError, match="expected mlp or tcn"):
+        D.Agent(CFG.load_config(None, ["policy.student_encoder_type=gru"]), 30, 40, 50, 8)

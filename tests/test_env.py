@@ -134,6 +134,22 @@ def test_no_nan_after_many_random_steps():
     assert o["obs_history"][:, -1] == pytest.approx(o["obs"])
 
 
+def test_a_long_history_shifts_each_step_and_restarts_at_an_episode_start():
+    e = make_env(3, overrides=(*FLAT, "env.observation.history_len=50", "env.init.fallen_prob=0.0"))
+    o = e.reset()
+    assert o["obs_history"].shape == (3, 50, 30) and (o["obs_history"] == o["obs"][:, None]).all()
+    seen = [o["obs"]]
+    for t in range(60):
+        if t == 59:
+            e._qvel[1, 0] = 1e6                          # robot 1 blows up: its episode ends and starts again
+        o, _, done, _ = e.step(np.zeros((3, 8), np.float32))
+        seen.append(o["obs"])
+    assert done.tolist() == [False, True, False]
+    seen = np.array(seen)                                # (61, 3, 30): every o_t the robots saw, oldest first
+    np.testing.assert_array_equal(o["obs_history"][0], seen[-50:, 0])
+    assert (o["obs_history"][1] == o["obs"][1]).all()    # a fresh episode's history is its first o_t repeated
+
+
 def test_randomized_parameters_in_range_and_distinct():
     e = make_env(64)
     e.reset()
@@ -583,6 +599,25 @@ def test_observation_noise_does_not_shift_with_other_robots_resets():
             rows.append(e.step(np.zeros((3, 8), np.float32))[0]["obs"][1])
         runs.append(np.array(rows))
     assert e.cfg["observation"]["noise"]["enabled"] and np.array_equal(*runs)
+
+
+def test_risers_passed_by_a_robot_placed_on_a_known_tread():
+    lanes = [dict(LANE, riser=0.12), dict(LANE, riser=0.12, num_steps=4)]
+    e = make_env(3, overrides=("env.terrain.mode=stairs", "env.terrain.stairs.flat_field_columns=1",
+                               "env.init.fallen_prob=0.0", "env.randomization.enabled=false"), lanes=lanes)
+    e.reset()
+    T = e.terrain
+    assert e.risers_passed().tolist() == [0, 0, 0]                    # the run-up, the run-up, the field
+    for x, want in ((2.5, 3), (0.6, 1), (-0.3, 0)):                   # treads past the first riser
+        e._qpos[:2, 0] = T.lane_start_x[0] + x * LANE["tread"]
+        e._qpos[:2, 2] = max(0.0, np.ceil(x)) * 0.12 + e.nominal_height + 0.005
+        e.batch.forward()
+        e._refresh_state()
+        assert e.risers_passed()[:2].tolist() == [want, want], x
+    e._qpos[:2, 0] = T.lane_start_x[0] + 8.5 * LANE["tread"]          # past lane 1's four risers, on its landing
+    e.batch.forward()
+    e._refresh_state()
+    assert e.risers_passed()[:2].tolist() == [9, 4]
 
 
 # -- §IV-A's fallen starts and recoverable falls -----------------------------------------------

@@ -23,7 +23,7 @@ import report  # noqa: E402
 RESULT_KEYS = {"format_version", "checkpoint", "variant", "method", "method_label", "paper_key", "iteration",
                "policy", "robot", "protocol", "success", "table5", "flat", "representation", "recovery", "wall_time_s"}
 CELL_KEYS = {"success", "success_per_run", "fell", "stalled", "left_lane", "e_smooth", "e_acc", "e_engy",
-             "time_to_goal_s", "robots_per_run"}
+             "time_to_goal_s", "robots_per_run", "failures_risers_passed"}
 
 
 def _run(args, timeout=300):
@@ -68,6 +68,8 @@ def test_quick_writes_every_output_with_documented_keys(quick_out):
         assert CELL_KEYS <= set(cell)
         total = sum(cell[k]["mean"] for k in ("success", "fell", "stalled", "left_lane"))
         assert total == pytest.approx(100.0)  # every robot gets exactly one outcome
+        hist = cell["failures_risers_passed"]["histogram"]     # one entry per failure (a single run here)
+        assert sum(hist) == round(cell["robots_per_run"] * (100 - cell["success"]["mean"]) / 100)
     assert set(res["table5"]) == {"irregular_16cm", "flight_20cm"}
     rep = res["representation"]
     assert rep["num_robots_per_run"] == [11]                     # 16 robots over 11 probe lanes: one each
@@ -216,6 +218,31 @@ def _rollout_histories(ckpt_path, steps=40):
         obs, _, _, _ = env.step(act(obs))
         hist.append(obs["obs_history"])
     return agent, np.concatenate(hist)
+
+
+def test_a_temporal_student_at_h50_exports_and_runs_from_its_files(tmp_path):
+    """policy.student_encoder_type tcn with a 50-step history: the exported policy.pt, in a fresh process, gives the
+    checkpoint's deployed actions on (B, 50, 30) histories, and policy.json says H = 50."""
+    run_dir = tmp_path / "tcn"
+    r = _run(["train.py", "--schedule", "paper", "--iterations", "1", "--num-envs", "8", "--no-progress",
+              "--run-dir", str(run_dir), "--set", "algorithm.num_steps=4", "--set", "env.terrain.mode=flat",
+              "--set", "policy.student_encoder_type=tcn", "--set", "env.observation.history_len=50"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    ckpt_path = str(run_dir / "checkpoints" / "last.pt")
+    r = _run(["evaluate.py", ckpt_path, "--export", str(tmp_path / "out")])
+    assert r.returncode == 0 and "input (B, 50, 30)" in r.stderr, r.stderr[-2000:]
+    spec = json.loads((tmp_path / "out" / "policy.json").read_text())
+    assert spec["input"]["shape"] == [-1, 50, 30] and spec["input"]["history_len"] == 50
+    _, agent, _ = checkpoint.load_checkpoint(ckpt_path)
+    inputs = np.random.default_rng(1).normal(size=(6, 50, 30)).astype(np.float32)
+    with torch.no_grad():
+        expected = agent.act_student(torch.from_numpy(inputs), torch.from_numpy(inputs[:, -1])).numpy()
+    np.save(tmp_path / "inputs.npy", inputs)
+    code = ("import sys, numpy as np, torch; d = sys.argv[1]; m = torch.jit.load(d + '/out/policy.pt'); "
+            "np.save(d + '/got.npy', m(torch.from_numpy(np.load(d + '/inputs.npy'))).detach().numpy())")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_allclose(np.load(tmp_path / "got.npy"), expected, rtol=1e-5, atol=1e-5)
 
 
 def test_export_round_trip_in_fresh_process(trained_ckpt, tmp_path):

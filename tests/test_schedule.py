@@ -192,14 +192,16 @@ def test_stairs_hop_declares_the_hand_staged_runs_of_the_shipped_checkpoints(sta
         ("climb", 3100, False), ("field", 3700, True)] and total == 3700
     ckpt, theirs, differ = _shipped_against_stage(shipped, configs[[s["name"] for s in stages].index(stage)])
     assert ckpt["iteration"] == next(s["until"] for s in stages if s["name"] == stage)
-    run_keys = {"runner.seed", "runner.torch_threads", "env.sim.nthread", "runner.iterations", "runner.schedule"}
+    run_keys = {"runner.seed", "runner.torch_threads", "env.sim.nthread", "runner.iterations", "runner.schedule",
+                "runner.check_interval"}      # the in-training check only logs; it came after these runs
     assert differ == run_keys, sorted(differ)
     assert theirs["runner.seed"] == 3
 
 
 @pytest.mark.parametrize("shipped,argv,method,run_keys", [
-    ("dynawm.pt", ["--wm", "res", "--mt", "on"], "dynawm", {"runner.schedule"}),  # made while `stairs` was `stairs-lanes`
-    ("cts.pt", ["--method", "cts"], "cts", set())])
+    # made while `stairs` was `stairs-lanes`; the in-training check (it only logs) came after both runs
+    ("dynawm.pt", ["--wm", "res", "--mt", "on"], "dynawm", {"runner.schedule", "runner.check_interval"}),
+    ("cts.pt", ["--method", "cts"], "cts", {"runner.check_interval"})])
 def test_the_default_schedule_declares_the_shipped_policies(shipped, argv, method, run_keys):
     """checkpoints/dynawm.pt and cts.pt are `python train.py ARGV` to its end: each one's config equals the last
     stage's in every key but run_keys."""

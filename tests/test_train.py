@@ -15,6 +15,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import checkpoint  # noqa: E402
+import checks  # noqa: E402
 import dynawm  # noqa: E402
 import train  # noqa: E402
 
@@ -329,6 +330,27 @@ def test_slim_checkpoint_fine_tunes_with_new_env_and_fresh_optimizers(tmp_path, 
         assert max((after["model"][net][k] - v).abs().max() for k, v in before["model"][net].items()) < 0.05, net
     count = lambda ck: float(next(v for k, v in ck["model"]["obs_norm"].items() if "count" in k))
     assert count(after) > count(before)
+
+
+def test_the_in_training_check_writes_its_columns_and_panel(tmp_path):
+    """One iteration with runner.check_interval=1: teacher and student on 12 / 16 cm box stairs (26 / 32 cm treads)
+    and on flat ground, 16 and 32 robots: percentages in [0, 100], v_x tracking in [0, 1], and curves.png drawn."""
+    d = str(tmp_path / "run")
+    assert main_in_process("--iterations", "1", "--run-dir", d, "--set", "runner.check_interval=1") == 0
+    row = rows(d)[0]
+    cols = [c for c in row if c.startswith("check_") and c != "check_s"]
+    assert sorted(cols) == sorted(checks.check_columns(["teacher", "student"])) and float(row["check_s"]) > 0
+    for c in cols:
+        v = float(row[c])
+        assert 0.0 <= v <= (1.0 if c.endswith("_vx") else 100.0), c
+    assert os.path.getsize(os.path.join(d, "curves.png")) > 0
+    assert not [c for c in rows(_tiny_run(tmp_path))[0] if c.startswith("check_")]   # 0: no check, no column
+
+
+def _tiny_run(tmp_path):
+    d = str(tmp_path / "nocheck")
+    assert main_in_process("--iterations", "1", "--run-dir", d, "--set", "runner.check_interval=0") == 0
+    return d
 
 
 def test_episode_stats_report_the_student_group_apart():

@@ -1,0 +1,58 @@
+"""The in-training check (runner.check_interval): teacher and deployed student, in the training process, on the trials
+that tell whether a run climbs and still drives: reach the top of 12 and 16 cm box stairs on 26 and 32 cm treads, and
+one 20 s episode on flat ground under Table IV's full commands. Noise on, 16 robots a stairs cell, 32 on flat ground;
+evaluate.py's protocol and runners (its `--quick` numbers come from the same code), so a column of metrics.csv and a
+quick evaluation of the saved checkpoint agree in kind. Not in the paper: a training log.
+
+Its columns: check_<policy>_<riser cm>cm_<tread cm>cm (success %, the top reached), check_<policy>_flat_vx (v_x
+tracking, fraction of its maximum) and check_<policy>_flat_fell (%). evaluate.py is imported inside the function:
+evaluate imports torch, mujoco and matplotlib lazily, and train.py only needs it when a check runs.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+CHECK = {"risers_m": [0.12, 0.16], "treads_m": [0.26, 0.32], "stairs_agents": 16, "flat_agents": 32, "seed": 7}
+
+
+def check_columns(policies) -> list:
+    """The metrics.csv columns of a check of `policies` ('teacher', 'student'), in order."""
+    cols = []
+    for p in policies:
+        cols += [f"check_{p}_{100 * r:.0f}cm_{100 * t:.0f}cm" for t in CHECK["treads_m"] for r in CHECK["risers_m"]]
+        cols += [f"check_{p}_flat_vx", f"check_{p}_flat_fell"]
+    return cols
+
+
+def policies_of(agent) -> list:
+    """The policies a variant has: the teacher (privileged encoder) and the deployed student, where it has them."""
+    return [p for p, enc in (("teacher", agent.teacher_encoder), ("student", agent.student_encoder)) if enc is not None]
+
+
+def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
+    """One check of the agent as it stands (no gradient, no normalizer update): a dict of check_columns.
+
+    `layouts`: the env's obs_layout, privileged_layout and num_actions (what evaluate.make_env checks against). The
+    physics uses the training's env.sim.nthread, so that a training beside another keeps to its cores.
+    """
+    import config
+    import evaluate
+    from metrics import OUTCOME_SUCCESS
+    from report import PROTOCOL, grid_lanes
+    lanes = grid_lanes(CHECK["risers_m"], CHECK["treads_m"])
+    table4 = config.default_env_config()["commands"]
+    threads = (f"env.sim.nthread={cfg_env['sim']['nthread']}",)
+    flat = threads + (f"env.commands.lin_vel_x={table4['lin_vel_x']}", f"env.commands.heading={table4['heading']}",
+                      f"env.commands.ang_vel_z={table4['ang_vel_z']}")
+    out = {}
+    for policy in policies_of(agent):
+        res = evaluate.run_stairs(agent, policy, layouts, cfg_env, lanes, CHECK["stairs_agents"],
+                                  PROTOCOL["command_vx_m_s"], CHECK["seed"], noise=True, overrides=threads)
+        for i, lane in enumerate(lanes):
+            won = res["outcome"][res["lane"] == i] == OUTCOME_SUCCESS
+            out[f"check_{policy}_{100 * lane['riser']:.0f}cm_{100 * lane['tread']:.0f}cm"] = 100.0 * float(won.mean())
+        f = evaluate.flat_means(evaluate.run_flat(agent, policy, layouts, cfg_env, CHECK["flat_agents"],
+                                                  CHECK["seed"], noise=True, overrides=flat))
+        out[f"check_{policy}_flat_vx"] = round(f["tracking_lin_vel"], 4)
+        out[f"check_{policy}_flat_fell"] = f["fell"]
+    return {k: round(v, 2) if isinstance(v, float) else v for k, v in out.items() if np.isfinite(v)}
