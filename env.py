@@ -1,8 +1,9 @@
 """Vectorized MuJoCo environment: N bipedal-wheeled robots on one stair-terrain height field.
 
 Paper: ../shared/paper/dynawm.tex, §III-C (rewards, Table III), §IV-A (terrain, domain randomization, Table IV).
-The terrain is built by terrain.py and the config read by config.py; the stair aids, which are not in the paper,
-live in stair_aids.py and are reached through `self.aids` only (marked "stair aids" below).
+The terrain is built by terrain.py and the config read by config.py; §IV-A's fallen starts are fallen.py's; the stair
+aids, which are not in the paper, live in stair_aids.py and are reached through `self.aids` only (marked "stair aids"
+below).
 
 Every robot lives in its own simulation of a `mujoco.batch.Batch`; all simulations share one terrain
 height field. State is read and written through `Batch.bind()` arrays, so observations, rewards, PD
@@ -19,17 +20,13 @@ import numpy as np
 from mujoco import batch as mjbatch
 
 from config import ConfigError, check_ranges, default_env_config, merge_config
-from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_from_euler, quat_rotate_inverse,
-                   restitution_to_dampratio, robot_spec, yaw_of)
+import fallen as fallen_starts
+from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_rotate_inverse, restitution_to_dampratio,
+                   robot_spec, yaw_of)
 from stair_aids import StairAids
 from terrain import Terrain, flat_world
 
 
-# §IV-A: "the robot's initial base pose was randomized across four states—front, down, or lying on either side".
-# Read as: on its front, on its back, on its left side, on its right side (docs/choices.md#fallen-starts);
-# (roll, pitch) of the base in rad, before the pose offset and the spawn yaw.
-FALLEN_STATES = {"front": (0.0, np.pi / 2), "back": (0.0, -np.pi / 2), "left": (-np.pi / 2, 0.0),
-                 "right": (np.pi / 2, 0.0)}
 UPRIGHT_TILT, UPRIGHT_HEIGHT = 0.3, 0.8     # upright: |g_xy| below this, base height at least this x nominal
 
 
@@ -93,14 +90,7 @@ class WheelLeggedEnv:
             if b not in bodies:
                 raise ConfigError(f"env.termination.contact_bodies: no body '{b}' in robot.xml (one of {bodies})")
         self.contact_bodies = np.array([m.body(b).id for b in cfg["termination"]["contact_bodies"]], np.int64)
-        init = cfg["init"]
-        bad = [st for st in init["fallen_states"] if st not in FALLEN_STATES]
-        if bad or not init["fallen_states"]:
-            raise ConfigError(f"env.init.fallen_states={init['fallen_states']!r}: expected a non-empty list of "
-                              f"{', '.join(FALLEN_STATES)}")
-        if init["fallen_prob"] > 0 and cfg["termination"]["down_time_s"] <= 0:
-            raise ConfigError(f"env.init.fallen_prob={init['fallen_prob']} needs env.termination.down_time_s > 0: "
-                              "a robot that starts lying down would be ended at its first step")
+        fallen_starts.check_config(cfg["init"], cfg["termination"])
         self._down_limit = max(1, int(np.ceil(cfg["termination"]["down_time_s"] / self.dt - 1e-6)))   # policy steps
         self.robot_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] != 0])
         key = m.keyframe("home")
@@ -176,7 +166,11 @@ class WheelLeggedEnv:
         # stairs mode: robots on a stair lane (not on the flat field beside them, terrain.stairs.flat_field_columns)
         self.on_lane = (self.terrain_type < self.terrain.num_lanes) if self.terrain.mode == "stairs" \
             else np.zeros(N, bool)
-        self._own_lane_collisions()
+        # each simulation collides with its own lane's boxes only (docs/choices.md#lanes): conaffinity 0 on the others'
+        boxes, others = self.terrain.other_lanes_boxes(self.terrain_type)
+        if len(boxes):
+            aff, geoms = b.expand("geom_conaffinity"), np.array([m.geom(name).id for name in boxes])
+            aff[:, geoms] = np.where(others, 0, aff[:, geoms])
         init_max = min(cfg["terrain"]["init_max_level"], n_levels - 1) if self.terrain.mode == "curriculum" else 0
         self.terrain_level = self.rng.integers(0, init_max + 1, N)
         self.env_origins = np.zeros((N, 3))
@@ -205,18 +199,6 @@ class WheelLeggedEnv:
         self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
         self._reward_fns = [fns[n] for n in self.reward_terms]
         self.episode_sums = np.zeros((N, len(self.reward_terms)))
-
-    def _own_lane_collisions(self):
-        """Stairs mode, box steps: each simulation collides with its robot's own lane's boxes only (the other lanes'
-        get conaffinity 0 there; the flat field's robots meet none), so that a robot's trajectory does not depend
-        on the lanes beside it (docs/choices.md#lanes). The height field of stairs geometry heightfield is one
-        shared geom: there a wheel past its lane's edge still meets the neighbour."""
-        if not len(self.terrain.box_column):
-            return
-        geoms = np.array([self.model.geom(f"step{k}").id for k in range(len(self.terrain.boxes))])
-        other = np.asarray(self.terrain.box_column)[None, :] != self.terrain_type[:, None]     # (N, boxes)
-        aff = self.batch.expand("geom_conaffinity")
-        aff[:, geoms] = np.where(other, 0, aff[:, geoms])
 
     @staticmethod
     def _size(layout):
@@ -642,19 +624,17 @@ class WheelLeggedEnv:
         joint[:, WHEEL] = 0.0
         qpos[:, 7 + np.arange(8)] = 0.0
         qpos[:, self.joint_qpos] = joint
-        state = self._draw_fallen(n)         # after every other draw: upright-only configs keep their RNG stream
-        fallen = state >= 0
-        if fallen.any():
-            names = init["fallen_states"]
-            rp = np.array([FALLEN_STATES[names[k]] for k in state[fallen]])
-            off = self.rng.uniform(-1, 1, (int(fallen.sum()), 2)) * init["fallen_offset"]
-            qpos[fallen, 3:7] = quat_from_euler(rp[:, 0] + off[:, 0], rp[:, 1] + off[:, 1], yaw[fallen])
+        # §IV-A's fallen starts (fallen.py), drawn after every other draw: upright-only configs keep their RNG stream
+        state = fallen_starts.draw_states(self.rng, init, n)
+        lying = state >= 0
+        if lying.any():
+            qpos[lying, 3:7] = fallen_starts.lying_quats(self.rng, init, state[lying], yaw[lying])
         self._qpos[ids] = qpos
         self._qvel[ids] = 0.0
         self._ctrl[ids] = 0.0
         self.batch.forward(ids=ids)
-        if fallen.any():
-            self._lay_on_ground(ids[fallen], init["height_margin"])
+        if lying.any():
+            fallen_starts.lay_on_ground(self, ids[lying], init["height_margin"])
         self.start_state[ids] = state
         self.stood_up[ids] = False
         self.down_steps[ids] = 0
@@ -672,34 +652,6 @@ class WheelLeggedEnv:
         self._refresh_state(ids)
         self.aids.reset(ids)             # stair aids: fresh flight times, stall timer and climb ratchet
 
-    def _draw_fallen(self, n: int) -> np.ndarray:
-        """(n,) start states of n resets: -1 upright, else an index into init.fallen_states (uniform), with
-        probability init.fallen_prob (§IV-A gives none; docs/choices.md#fallen-starts). No draw at 0."""
-        init = self.cfg["init"]
-        if init["fallen_prob"] <= 0:
-            return np.full(n, -1, np.int64)
-        lying = self.rng.uniform(size=n) < init["fallen_prob"]
-        which = self.rng.integers(0, len(init["fallen_states"]), n)
-        return np.where(lying, which, -1)
-
-    def _lay_on_ground(self, ids, margin: float):
-        """Shift the robots `ids` (posed and forwarded) up or down so that the lowest point of their geoms' boxes
-        is `margin` above the highest terrain under their reach: a lying robot starts in no penetration."""
-        m = self.model
-        g = self.robot_geoms
-        xmat = self._geom_xmat[ids][:, g].reshape(len(ids), len(g), 3, 3)
-        xpos = self._geom_xpos[ids][:, g]
-        centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-        z_low = xpos[..., 2] + np.einsum("ngj,gj->ng", xmat[:, :, 2, :], centre) \
-            - np.einsum("ngj,gj->ng", np.abs(xmat[:, :, 2, :]), half)
-        lowest = z_low.min(1)
-        probe = np.linspace(-0.7, 0.7, 15)          # m: legs and wheels reach 0.6 m from a lying base
-        gx, gy = np.meshgrid(probe, probe, indexing="ij")
-        base = self._qpos[ids, 0:2]
-        ground = self.ground_height(base[:, :1] + gx.ravel(), base[:, 1:] + gy.ravel(), ids).max(1)
-        self._qpos[ids, 2] += ground + margin - lowest
-        self.batch.forward(ids=ids)
-
     # ------------------------------------------------------------------------------------------
     # Stairs mode geometry, checkpoint state
     # ------------------------------------------------------------------------------------------
@@ -716,16 +668,15 @@ class WheelLeggedEnv:
         return self.terrain.lane_end_x[self.terrain_type]
 
     def risers_passed(self) -> np.ndarray:
-        """(N,) risers of its lane that both wheels' centres are past (a wheel centre past a riser's x stands on
-        that tread or beyond: it cannot be inside the step); 0 off the lanes."""
-        x = self.wheel_pos_w[:, :, 0].min(1)
-        return (self.terrain.riser_x[self.terrain_type] < x[:, None]).sum(1)
+        """(N,) risers of its lane that both wheels' centres are past (Terrain.risers_passed); 0 off the lanes."""
+        return self.terrain.risers_passed(self.terrain_type, self.wheel_pos_w[:, :, 0].min(1))
 
     _STATE_ARRAYS = ("commands", "actions", "last_actions", "last_last_actions", "last_joint_vel",
                      "last_base_vel_w", "torques", "episode_step", "command_timer", "heading_cmd", "episode_sums",
                      "commanded_distance", "obs_history", "friction", "restitution", "added_mass",
                      "com_offset", "motor_strength", "kp_factor", "kd_factor", "terrain_level",
-                     "env_origins", "_expected_time", "down_steps", "start_state", "stood_up")      # then the stair aids' StairAids.STATE_ARRAYS
+                     "env_origins", "_expected_time", "down_steps", "start_state",
+                     "stood_up")      # then the stair aids' StairAids.STATE_ARRAYS
     _SIM_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
 
     def state_dict(self) -> dict:

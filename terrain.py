@@ -67,6 +67,7 @@ class Terrain:
         self.x0 = self.y0 = -nb * hs
         self.origins = np.zeros((levels, len(types), 3))
         self.labels = np.zeros((levels, len(types)))
+        self.riser_x = np.full((len(types), 1), np.inf)     # no lanes: risers_passed is 0
         self.geometry = cfg["stairs_geometry"]
         if self.geometry not in ("boxes", "heightfield"):
             raise ConfigError(f"env.terrain.stairs_geometry must be boxes or heightfield, got '{self.geometry}'")
@@ -257,6 +258,19 @@ class Terrain:
         i = np.clip(((x - self.x0) / self.hs).astype(np.int64), 0, nx - 1)
         j = np.clip(((y - self.y0) / self.hs).astype(np.int64), 0, ny - 1)
         return self._min4.ravel()[i * ny + j]
+
+    def other_lanes_boxes(self, columns: np.ndarray) -> tuple:
+        """Stairs mode, box steps: (the box geoms' names, (N, boxes) bool: box k is of another lane than column n's).
+        A simulation that ignores those collides with its own lane alone (the flat field's with none); a height
+        field (stairs geometry heightfield) is one shared geom, where a wheel past its lane's edge still meets the
+        neighbour."""
+        names = [f"step{k}" for k in range(len(self.box_column))]
+        return names, np.asarray(self.box_column, np.int64)[None, :] != np.asarray(columns)[:, None]
+
+    def risers_passed(self, columns: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """(N,) risers of each column's lane at x < `x` (a wheel centre past a riser's x stands on that tread or
+        beyond: it cannot be inside the step); 0 on the flat field."""
+        return (self.riser_x[columns] < np.asarray(x)[:, None]).sum(1)
 
     def add_to_spec(self, spec: mujoco.MjSpec):
         """Add the terrain to a robot spec: the height field (or, for box stairs lanes, a ground plane) and
