@@ -210,6 +210,9 @@ LEGACY_VALUES = {
     "runner.check_interval": 0,               # no in-training check
     "policy.student_encoder_type": "mlp",     # the flattened-history MLP
     "policy.tcn": CURRENT,                    # unused with an mlp student encoder
+    "env.rewards.hop_ref_cue": "distance",    # the reference hop began by its distance zones
+    "env.rewards.hop_ref_touch": CURRENT,     # unused with the distance cue
+    "env.rewards.hop_ref_times": CURRENT,
 }
 
 

@@ -112,6 +112,13 @@ env:
     hop_ref_sigma: 0.3        # rad, width of stairs_hop_ref's exp(-(q_knee - q_ref)^2 / sigma^2)
     hop_ref_lookahead: 0.2    # m past a wheel's front searched for a riser
     hop_ref_min_rise: 0.03    # m, a terrain rise this high above the ground under the wheel counts as a riser
+    hop_ref_cue: distance     # what starts the reference hop: distance (the zones above, read from the terrain ahead)
+                              # | contact (the leading wheel touching the riser, an event the student senses;
+                              # the phases then run on time: hop_ref_times)
+    hop_ref_touch: 0.015      # m of riser_distance at which a wheel touches the riser (contact cue): at contact it
+                              # reads 0.003-0.013 (1 cm samples of a 1 cm height map), 2 cm before it 0.023
+    hop_ref_times: [0.1, 0.25]   # s after the touch where the extension and the tuck begin (the crouch before them);
+                              # the tuck lasts until the wheel's centre is over the riser (or 1 s)
     scales:
       tracking_lin_vel: 7.0
       tracking_ang_vel: 4.0

@@ -24,6 +24,13 @@ if TYPE_CHECKING:                       # type hints only: dynawm.py imports thi
 RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 
 
+def contact_phase(since_touch: np.ndarray, times) -> np.ndarray:
+    """Phase of the contact-cued reference hop (rewards.hop_ref_cue: contact) `since_touch` s after the leading wheel
+    touched the riser (NaN: no touch): 0 crouch before times[0], 1 extension before times[1], 2 tuck after, -1 none."""
+    t = np.nan_to_num(since_touch, nan=-1.0)
+    return np.select([t < 0, t < times[0], t < times[1]], [-1, 0, 1], 2)
+
+
 def hop_reference(d: np.ndarray, zones, knee) -> np.ndarray:
     """Knee reference (rad) of the reference hop (rewards.hop_ref_*) at riser distances `d` (m, any shape):
     knee[0] (crouch) for zones[0] >= d > zones[1], knee[1] (extension) for zones[1] >= d > zones[2], knee[2]
@@ -37,7 +44,7 @@ class StairAids:
     """The stair aids of one WheelLeggedEnv, reading the env's state; per-robot state of their own below."""
 
     # checkpoint state (env.state_dict); absent from checkpoints older than the aids: each keeps its reset value
-    STATE_ARRAYS = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best")
+    STATE_ARRAYS = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch")
 
     def __init__(self, env):
         self.env = env
@@ -60,6 +67,11 @@ class StairAids:
         self.climb_best = np.zeros(N)               # m, highest ground under both wheels this episode (stairs_climb)
         self.stall_anchor = np.zeros((N, 2))        # m, base xy where the robot last moved stall_distance
         self.stall_timer = np.zeros(N)              # s since then
+        cue = cfg["rewards"]["hop_ref_cue"]
+        if cue not in ("distance", "contact"):
+            raise ConfigError(f"env.rewards.hop_ref_cue must be distance or contact, got '{cue}'")
+        self.contact_cue = cue == "contact"
+        self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
 
     # ------------------------------------------------------------------------------------------
     # Hooks: WheelLeggedEnv calls these from its step and reset
@@ -70,6 +82,7 @@ class StairAids:
         self.wheel_air_time[ids] = 0.0
         self.stall_anchor[ids] = env.base_pos[ids, :2]     # the spawn point
         self.stall_timer[ids] = 0.0
+        self.since_touch[ids] = np.nan
         if self.climb_on:
             self.climb_best[ids] = self._ground_under_wheels(ids)
 
@@ -79,6 +92,8 @@ class StairAids:
         self.touchdown_air_time = np.where(contact, self.wheel_air_time, 0.0)
         self.wheel_air_time = np.where(contact, 0.0, self.wheel_air_time + dt)
         self._update_stall_timer()
+        if self.contact_cue:
+            self._update_touch()
 
     def after_rewards(self):
         """Per step, after the rewards: move the climb ratchet up once stairs_climb has paid this step."""
@@ -134,7 +149,7 @@ class StairAids:
         # hop over the shipped teacher that lands on 12 cm box treads (docs/experiments.md).
         r = self.env.cfg["rewards"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
-        ref = hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"])
+        ref = self._hop_targets(r["hop_ref_knee"], d)
         in_zone = ~np.isnan(ref)
         err = np.where(in_zone, self.env.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
         return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
@@ -156,13 +171,34 @@ class StairAids:
         env = self.env
         r, scale = env.cfg["rewards"], env.cfg["control"]["leg_action_scale"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        q = np.where(self._stepping_aid_on(), hop_reference(d, r["hop_ref_zones"], r["hop_ref_knee"]), np.nan)
-        lean = hop_reference(d, r["hop_ref_zones"], r["hop_ref_lean"])      # NaN q makes the hips NaN too
+        q = np.where(self._stepping_aid_on(), self._hop_targets(r["hop_ref_knee"], d), np.nan)
+        lean = self._hop_targets(r["hop_ref_lean"], d)      # NaN q makes the hips NaN too
         out = np.full((env.num_envs, 8), np.nan)
         for knee, hip in zip(KNEE, HIP):
             out[:, knee] = (q - env.default_joint_pos[knee]) / scale
             out[:, hip] = (-q / 2 + lean - env.default_joint_pos[hip]) / scale
         return out
+
+    def _update_touch(self):
+        """Contact cue: the time since the leading wheel's front touched a riser (within hop_ref_touch of its face),
+        the clock of the hop's phases; it ends when no riser is within the lookahead any more (the wheel's centre is
+        over it, or the robot backed off) or 1 s into the tuck."""
+        r, dt = self.env.cfg["rewards"], self.env.dt
+        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
+        t = np.where(np.isnan(self.since_touch), np.where(d <= r["hop_ref_touch"], 0.0, np.nan), self.since_touch + dt)
+        over = ~np.isfinite(d) | (t > r["hop_ref_times"][1] + 1.0)
+        self.since_touch = np.where(over, np.nan, t)
+
+    def _hop_targets(self, values, d: np.ndarray) -> np.ndarray:
+        """The reference hop's per-phase `values` (crouch, extension, tuck) at the robots' (or wheels', d (N, 2))
+        phases: by the riser distance d in hop_ref_zones, or with the contact cue by the time since the touch (the
+        same for both wheels); NaN where there is no hop."""
+        r = self.env.cfg["rewards"]
+        if not self.contact_cue:
+            return hop_reference(d, r["hop_ref_zones"], values)
+        phase = contact_phase(self.since_touch, r["hop_ref_times"])
+        out = np.where(phase >= 0, np.asarray(values, float)[np.maximum(phase, 0)], np.nan)
+        return np.broadcast_to(out.reshape(out.shape + (1,) * (d.ndim - 1)), d.shape)
 
     def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
         """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point

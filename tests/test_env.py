@@ -233,7 +233,7 @@ def test_state_dict_keys_are_the_checkpoint_format():
         "episode_step", "command_timer", "heading_cmd", "episode_sums", "commanded_distance", "obs_history",
         "friction", "restitution", "added_mass", "com_offset", "motor_strength", "kp_factor", "kd_factor",
         "terrain_level", "env_origins", "_expected_time", "down_steps", "start_state", "stood_up",
-        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
+        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
     state["stall_timer"][:] = 0.5               # state_dict holds copies
     e.load_state_dict(state)
     assert e.stall_timer.tolist() == [0.5, 0.5]
@@ -618,6 +618,35 @@ def test_risers_passed_by_a_robot_placed_on_a_known_tread():
     e.batch.forward()
     e._refresh_state()
     assert e.risers_passed()[:2].tolist() == [9, 4]
+
+
+def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_flat_ground():
+    """hop_ref_cue contact: robot 0 is moved toward its lane's first riser, the leading wheel's front 10, 5, 2 cm from
+    its face, then touching it; robot 1 the same on the flat field. The clock starts at the touch, the phases follow
+    hop_ref_times (crouch, extension at 0.09 s, tuck at 0.25 s), and the flat field's robot never hops."""
+    over = ("env.terrain.mode=stairs", "env.terrain.stairs.flat_field_columns=1", "env.init.fallen_prob=0.0",
+            "env.randomization.enabled=false", "env.rewards.hop_ref_cue=contact", "env.rewards.hop_ref_times=[0.09,0.25]",
+            *HOP_REF)
+    e = make_env(2, overrides=over, lanes=[LANE])
+    e.reset()
+    e.commands[:, 0] = 0.5
+    riser = e.terrain.lane_start_x[0]
+    seen, knees = [], []
+    for gap in (0.10, 0.05, 0.02) + (0.0,) * 16:
+        e._qpos[:, 0] = e._qpos[:, 0] - e.wheel_pos_w[:, :, 0].max(1) + riser - e.wheel_radius - gap
+        e.batch.forward()
+        e._refresh_state()
+        e.aids.after_physics()
+        seen.append(e.aids.since_touch.copy())
+        knees.append(e.hop_ref_actions()[:, 2] * 0.25 + 1.0)      # knee_L reference (rad)
+    seen, knees = np.array(seen), np.array(knees)
+    assert np.isnan(seen[:3, 0]).all() and seen[3:, 0] == pytest.approx(0.02 * np.arange(16))
+    assert np.isnan(seen[:, 1]).all() and np.isnan(knees[:, 1]).all()           # the flat field: no riser, no hop
+    assert np.isnan(knees[:3, 0]).all()
+    assert knees[3:8, 0] == pytest.approx([1.6] * 5) and knees[8:16, 0] == pytest.approx([0.6] * 8)   # 0-0.08, 0.1-0.24 s
+    assert knees[16:, 0] == pytest.approx([2.2] * 3)                              # the tuck from 0.26 s
+    with pytest.raises(C.ConfigError, match="hop_ref_cue"):
+        make_env(1, overrides=("env.rewards.hop_ref_cue=sound",))
 
 
 # -- §IV-A's fallen starts and recoverable falls -----------------------------------------------
