@@ -15,11 +15,15 @@ import numpy as np
 CHECK = {"risers_m": [0.12, 0.16], "treads_m": [0.26, 0.32], "stairs_agents": 16, "flat_agents": 32, "seed": 7}
 
 
+def _cell(policy: str, riser: float, tread: float) -> str:
+    return f"check_{policy}_{100 * riser:.0f}cm_{100 * tread:.0f}cm"
+
+
 def check_columns(policies) -> list:
     """The metrics.csv columns of a check of `policies` ('teacher', 'student'), in order."""
     cols = []
     for p in policies:
-        cols += [f"check_{p}_{100 * r:.0f}cm_{100 * t:.0f}cm" for t in CHECK["treads_m"] for r in CHECK["risers_m"]]
+        cols += [_cell(p, r, t) for t in CHECK["treads_m"] for r in CHECK["risers_m"]]
         cols += [f"check_{p}_flat_vx", f"check_{p}_flat_fell"]
     return cols
 
@@ -50,7 +54,7 @@ def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
                                   PROTOCOL["command_vx_m_s"], CHECK["seed"], noise=True, overrides=threads)
         for i, lane in enumerate(lanes):
             won = res["outcome"][res["lane"] == i] == OUTCOME_SUCCESS
-            out[f"check_{policy}_{100 * lane['riser']:.0f}cm_{100 * lane['tread']:.0f}cm"] = 100.0 * float(won.mean())
+            out[_cell(policy, lane["riser"], lane["tread"])] = 100.0 * float(won.mean())
         f = evaluate.flat_means(evaluate.run_flat(agent, policy, layouts, cfg_env, CHECK["flat_agents"],
                                                   CHECK["seed"], noise=True, overrides=flat))
         out[f"check_{policy}_flat_vx"] = round(f["tracking_lin_vel"], 4)

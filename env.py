@@ -146,6 +146,7 @@ class WheelLeggedEnv:
         self.torques = np.zeros((N, 8))
         self.episode_step = np.zeros(N, np.int64)
         self.down_steps = np.zeros(N, np.int64)     # consecutive policy steps down (termination.down_time_s)
+        self.down = np.zeros(N, bool)               # down at the last step (is_down)
         self.start_state = np.full(N, -1, np.int64)  # the episode's start: -1 upright, else fallen_states' index
         self.stood_up = np.zeros(N, bool)           # upright at some step of this episode
         self.command_timer = np.zeros(N)
@@ -258,6 +259,7 @@ class WheelLeggedEnv:
         self.episode_step += ~frozen
         self.command_timer += self.dt
         self.commanded_distance += np.abs(self.commands[:, 0]) * self.dt
+        self.down = self.is_down()       # the down rule's (termination.down_time_s) and the stall timer's
         self.aids.after_physics()        # stair aids: the wheels' flight times, the stall timer
 
         # rewards: each term times its weight and dt (reward per policy step = weighted rate x dt)
@@ -492,8 +494,7 @@ class WheelLeggedEnv:
     def _terminated(self) -> np.ndarray:
         """A robot down for termination.down_time_s on end (0: at its first step down, a fall ends the episode;
         > 0: a fall is recoverable, as the paper's fallen starts need), or stalled (stair aids)."""
-        down = self.is_down()
-        self.down_steps = np.where(down, self.down_steps + 1, 0)
+        self.down_steps = np.where(self.down, self.down_steps + 1, 0)
         self.stood_up |= self.is_upright()
         return (self.down_steps >= self._down_limit) | self.aids.stalled()      # stair aids: the stall termination
 

@@ -244,7 +244,7 @@ class StairAids:
         moved = dist >= t["stall_distance"]
         # a robot told to stand, one down (lying is the down rule's: termination.down_time_s) and the flat field's
         # (told to stand or to turn on the spot, they were ended as stalled) restart the timer
-        restart = moved | (np.abs(env.commands[:, 0]) <= 0.1) | ~self.stall_watched | env.is_down()
+        restart = moved | (np.abs(env.commands[:, 0]) <= 0.1) | ~self.stall_watched | env.down
         self.stall_anchor[restart] = env.base_pos[restart, :2]
         self.stall_timer = np.where(restart, 0.0, self.stall_timer + env.dt)
 

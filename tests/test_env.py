@@ -769,6 +769,8 @@ def test_the_stall_rule_leaves_the_flat_field_and_a_lying_robot_alone():
     e._qpos[0, 3:7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)      # robot 0 on its side: down
     e.batch.forward()
     e._refresh_state()
+    e.down = e.is_down()                               # as env.step has it before the stair aids' hook
+    assert e.down[0]
     for _ in range(30):
         e.aids.after_physics()
     assert not e.aids.stalled().any()
