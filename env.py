@@ -1,9 +1,9 @@
 """Vectorized MuJoCo environment: N bipedal-wheeled robots on one stair-terrain height field.
 
 Paper: ../shared/paper/dynawm.tex, §III-C (rewards, Table III), §IV-A (terrain, domain randomization, Table IV).
-The terrain is built by terrain.py and the config read by config.py; §IV-A's fallen starts are fallen.py's; the stair
-aids, which are not in the paper, live in stair_aids.py and are reached through `self.aids` only (marked "stair aids"
-below).
+The terrain is built by terrain.py and the config read by config.py; Table III's reward terms are rewards.py's, §IV-A's
+fallen starts fallen.py's; the stair aids, which are not in the paper, live in stair_aids.py and are reached through
+`self.aids` only (marked "stair aids" below).
 
 Every robot lives in its own simulation of a `mujoco.batch.Batch`; all simulations share one terrain
 height field. State is read and written through `Batch.bind()` arrays, so observations, rewards, PD
@@ -21,8 +21,8 @@ from mujoco import batch as mjbatch
 
 from config import ConfigError, check_ranges, default_env_config, merge_config
 import fallen as fallen_starts
-from robot import (HIP, JOINT_NAMES, LEFT_LEG, LEG, RIGHT_LEG, WHEEL, quat_rotate_inverse, restitution_to_dampratio,
-                   robot_spec, yaw_of)
+from rewards import TableIIIRewards
+from robot import JOINT_NAMES, LEG, WHEEL, quat_rotate_inverse, restitution_to_dampratio, robot_spec, yaw_of
 from stair_aids import StairAids
 from terrain import Terrain, flat_world
 
@@ -33,7 +33,7 @@ UPRIGHT_TILT, UPRIGHT_HEIGHT = 0.3, 0.8     # upright: |g_xy| below this, base h
 # ----------------------------------------------------------------------------------------------
 # The environment.
 # ----------------------------------------------------------------------------------------------
-class WheelLeggedEnv:
+class WheelLeggedEnv(TableIIIRewards):
     """N robots, each in its own simulation of one Batch, on one shared terrain.
 
     Observation layout (pieces in order, sizes in `obs_layout` / `privileged_layout`):
@@ -189,7 +189,7 @@ class WheelLeggedEnv:
         # -- stair aids (not in the paper, stair_aids.py): their state, reward terms and stall termination ----
         self.aids = StairAids(self)
 
-        # -- rewards (Table III): term name -> weight; functions are `_reward_<name>`, here or (aids) on self.aids
+        # -- rewards (Table III): term name -> weight; functions are `_reward_<name>`, rewards.py's or (aids) self.aids
         self.reward_scales = dict(cfg["rewards"]["scales"])
         fns = {n: getattr(self, f"_reward_{n}", None) or getattr(self.aids, f"_reward_{n}", None)
                for n in self.reward_scales}
@@ -413,54 +413,6 @@ class WheelLeggedEnv:
     def get_observations(self) -> dict:
         """A copy of the observation dict returned by the last reset() or step()."""
         return {k: v.copy() for k, v in self.last_obs.items()}
-
-    # ------------------------------------------------------------------------------------------
-    # Rewards (Table III). Each returns the unweighted term (N,); the weight is in config.
-    # ------------------------------------------------------------------------------------------
-    def _reward_tracking_lin_vel(self):
-        # v_xy in the base frame against (v_x^cmd, 0): a wheeled biped cannot strafe, so the lateral
-        # command of Table IV's v_xy is fixed at 0 and lateral slip is penalized by this term.
-        err = np.square(self.base_lin_vel[:, 0] - self.commands[:, 0]) + np.square(self.base_lin_vel[:, 1])
-        return np.exp(-self.cfg["rewards"]["tracking_coef"] * err)
-
-    def _reward_tracking_ang_vel(self):
-        return np.exp(-self.cfg["rewards"]["tracking_coef"] * np.square(self.base_ang_vel[:, 2] - self.commands[:, 1]))
-
-    def _reward_orientation(self):
-        return np.linalg.norm(self.projected_gravity[:, :2], axis=1)     # ||g_xy||_2, not squared (Table III)
-
-    def _reward_torques(self):
-        return np.sum(np.square(self.torques), axis=1)
-
-    def _reward_dof_acc(self):
-        return np.sum(np.square((self.joint_vel - self.last_joint_vel) / self.dt), axis=1)
-
-    def _reward_action_rate(self):
-        return np.sum(np.square(self.actions - self.last_actions), axis=1)
-
-    def _reward_action_smoothness(self):
-        return np.sum(np.square(self.actions - 2 * self.last_actions + self.last_last_actions), axis=1)
-
-    def _reward_feet_distance(self):
-        gap = np.abs(self.wheel_pos_b[:, 0, 1] - self.wheel_pos_b[:, 1, 1])
-        return np.abs(gap - self.cfg["rewards"]["feet_distance_target"])
-
-    def _reward_no_fly(self):
-        # Table III: n^nf "counts total wheel lift-off events"; as written, we count the wheels that
-        # are off the ground at this step (0, 1 or 2), so a longer flight costs more.
-        return np.sum(~self.wheel_contact, axis=1).astype(np.float64)
-
-    def _reward_joint_pos_bias(self):
-        return np.linalg.norm(self.joint_pos[:, LEG] - self.default_joint_pos[LEG], axis=1)
-
-    def _reward_leg_pos_bias(self):
-        # both legs share sign conventions (robot.xml), so q_left - q_right is zero for a symmetric pose
-        return np.linalg.norm(self.joint_pos[:, LEFT_LEG] - self.joint_pos[:, RIGHT_LEG], axis=1)
-
-    def _reward_hip_rate(self):
-        # Table III gives this term a positive weight (+0.1), which rewards hip angles above 0.05 rad;
-        # implemented as written.
-        return np.linalg.norm(np.maximum(0.0, self.joint_pos[:, HIP] - self.cfg["rewards"]["hip_rate_threshold"]), axis=1)
 
     # ------------------------------------------------------------------------------------------
     # Stair aids (not in the paper): what dynawm.py, evaluate.py and their tests ask the env for
