@@ -1,18 +1,21 @@
 """The in-training check (runner.check_interval): teacher and deployed student, in the training process, on the trials
-that tell whether a run climbs and still drives: reach the top of 12 and 16 cm box stairs on 26 and 32 cm treads, and
-one 20 s episode on flat ground under Table IV's full commands. Noise on, 16 robots a stairs cell, 32 on flat ground;
+that tell whether a run climbs, still drives and gets up: reach the top of 12 and 16 cm box stairs on 26 and 32 cm
+treads, one 20 s episode on flat ground under Table IV's full commands, and the stand-up test from each of §IV-A's four
+lying states (recovery.py). Noise on, 16 robots a stairs cell, 32 on flat ground, 8 per lying state;
 evaluate.py's protocol and runners (its `--quick` numbers come from the same code), so a column of metrics.csv and a
 quick evaluation of the saved checkpoint agree in kind. Not in the paper: a training log.
 
 Its columns: check_<policy>_<riser cm>cm_<tread cm>cm (success %, the top reached), check_<policy>_flat_vx (v_x
-tracking, fraction of its maximum) and check_<policy>_flat_fell (%). evaluate.py is imported inside the function:
+tracking, fraction of its maximum), check_<policy>_flat_fell (%) and check_<policy>_standup (% upright within
+5 s, over the four states). evaluate.py is imported inside the function:
 evaluate imports torch, mujoco and matplotlib lazily, and train.py only needs it when a check runs.
 """
 from __future__ import annotations
 
 import numpy as np
 
-CHECK = {"risers_m": [0.12, 0.16], "treads_m": [0.26, 0.32], "stairs_agents": 16, "flat_agents": 32, "seed": 7}
+CHECK = {"risers_m": [0.12, 0.16], "treads_m": [0.26, 0.32], "stairs_agents": 16, "flat_agents": 32,
+         "standup_agents": 8, "seed": 7}
 
 
 def _cell(policy: str, riser: float, tread: float) -> str:
@@ -24,7 +27,7 @@ def check_columns(policies) -> list:
     cols = []
     for p in policies:
         cols += [_cell(p, r, t) for t in CHECK["treads_m"] for r in CHECK["risers_m"]]
-        cols += [f"check_{p}_flat_vx", f"check_{p}_flat_fell"]
+        cols += [f"check_{p}_flat_vx", f"check_{p}_flat_fell", f"check_{p}_standup"]
     return cols
 
 
@@ -41,6 +44,7 @@ def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
     """
     import config
     import evaluate
+    import recovery
     from metrics import OUTCOME_SUCCESS
     from report import PROTOCOL, grid_lanes
     lanes = grid_lanes(CHECK["risers_m"], CHECK["treads_m"])
@@ -59,4 +63,8 @@ def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
                                                   CHECK["seed"], noise=True, overrides=flat))
         out[f"check_{policy}_flat_vx"] = round(f["tracking_lin_vel"], 4)
         out[f"check_{policy}_flat_fell"] = f["fell"]
+        stood = [recovery.run_recovery(agent, policy, layouts, cfg_env, st, CHECK["standup_agents"], CHECK["seed"],
+                                       noise=True, overrides=threads)["success"]
+                 for st in PROTOCOL["recovery"]["states"]]
+        out[f"check_{policy}_standup"] = 100.0 * float(np.concatenate(stood).mean())
     return {k: round(v, 2) if isinstance(v, float) else v for k, v in out.items() if np.isfinite(v)}

@@ -224,7 +224,8 @@ runner:
   pc_corr_interval: 25        # iterations between student/teacher PC-correlation logs (needs evaluate.py)
   pc_corr_samples: 4096       # rollout samples used for the PC-correlation
   check_interval: 250         # iterations between in-training checks of teacher and student (checks.py: 12 / 16 cm box
-                              # stairs on 26 / 32 cm treads, flat ground under Table IV's commands); 0 = none
+                              # stairs on 26 / 32 cm treads, flat ground under Table IV's commands, stand-up from
+                              # the four lying states); 0 = none
   profiles:                   # --profile NAME applies NAME's overrides before --set
     paper:                    # the paper's setting (§IV): 4000 envs, 3000 teachers / 1000 students, CTS sizes
       - runner.num_envs=4000

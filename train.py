@@ -254,8 +254,9 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
               ("(b) episode reward", "episode return", [("ep_return", "-"), ("ep_return_student", "--")]),
               ("(c) terrain level", "curriculum level", [("terrain_level", "-"), ("terrain_level_stairs_up", "--")]),
               ("(d) PC-correlation (height)", "PC-Corr", [("pc_corr_teacher", "-"), ("pc_corr_student", "--")]),
-              ("(e) check: top of box stairs", "success (%)", [(f"check_{p}_{h}cm", s) for p, s in
-                                                               (("teacher", "-"), ("student", "--")) for h in (12, 16)])]
+              ("(e) check: top of box stairs, stand-up", "success (%)",
+               [(f"check_{p}_{h}", s) for p, s in (("teacher", "-"), ("student", "--"))
+                for h in ("12cm", "16cm", "standup")])]
     # stage boundaries of a scheduled run (metrics.csv's stage column; the first run's, when overlaid)
     bounds = [(int(a["iteration"]), b["stage"]) for a, b in zip(runs[0], runs[0][1:])
               if a.get("stage") and b.get("stage") and a["stage"] != b["stage"]]
