@@ -56,7 +56,7 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
-    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "hop_bc_coef", "hop_bc_anchor",
+    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef", "hop_bc_anchor",
                                            "student_epochs", "lr_ppo", "lr_wm", "lr_student", "lr_hop_bc")},
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
                                            "num_steps")},
@@ -213,6 +213,7 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_cue": "distance",    # the reference hop began by its distance zones
     "env.rewards.hop_ref_touch": CURRENT,     # unused with the distance cue
     "env.rewards.hop_ref_times": CURRENT,
+    "algorithm.lambda_action": 0.0,           # the student learned from L_moment + λ·L_mse alone
 }
 
 

@@ -173,6 +173,9 @@ algorithm:
   student_minibatches: 4      # minibatches per student epoch
   tau: 0.99                   # τ of the momentum target EMA (eq. 7), paper range [0.9, 0.99]
   lambda_mse: 1.0             # λ, weight of L_mse (eq. 9) in L_moment + λ·L_mse (paper gives no value)
+  lambda_action: 0.0          # not in the paper (0 = the paper): weight of L_act, the gap between the actor's means on
+                              # zˢ and on zᵗ over the students' own rows (the teacher's actions as targets, DAgger-
+                              # like), added to the student step; gradients reach θˢ only (docs/choices.md)
   hop_bc_coef: 0.0            # not in the paper (0 = the paper): weight of L_hop_bc, the mean squared gap between the
                               # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
                               # stairs-up rows, a step of its own optimizer after each PPO step (docs/choices.md)

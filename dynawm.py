@@ -7,7 +7,8 @@ at student_every 4); `DynaWM.update` takes the teachers' rows D^t and the studen
 epochs of L_moment (eq. 8) + λ·L_mse (eq. 9) with the EMA of eq. 7 (lines 14-18), one method per step.
 The baselines (§IV-B) are Agent variants: the networks they have and what PPO's encoder and the critic see;
 collect and update take no branch of their own for them.
-Not in the paper: the reference-hop action mix, `HopAids` of stair_aids.py, idle at the defaults.
+Not in the paper: the reference-hop action mix, `HopAids` of stair_aids.py, and the action targets L_act of the
+student step (algorithm.lambda_action), both idle at the defaults.
 Naming: D_t / D_s = one group's rows of the whole rollout (CleanRL's b_), mb_ = one minibatch; θᵗ teacher encoder,
 θˢ student encoder, θ̂ˢ momentum target encoder, ω world model, ξ predictor, φ critic, τ EMA decay, λ L_mse weight.
 Checkpoint files: checkpoint.py; the learner's benchmark: bench.py update.
@@ -234,6 +235,13 @@ def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
     return out
 
 
+def loss_action(agent: Agent, h_n, obs_n, a_t) -> torch.Tensor:
+    """Not in the paper (algorithm.lambda_action): L_act = ‖π(zˢ, o_t) − π(zᵗ, o_t)‖², the actor's mean on the
+    student latent against its mean on the teacher latent (a_t, detached) over the students' own rows: the latent
+    error weighed by what it changes in the action. Only θˢ steps on it (the student optimizer)."""
+    return (agent.actor(agent.student_encoder(h_n), obs_n) - a_t).square().sum(-1).mean()
+
+
 @torch.no_grad()
 def ema_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """Eq. 7: θ̂ˢ ← τ·θ̂ˢ + (1 − τ)·θˢ (Alg. 1 prints "(1 − τθˢ)"; eq. 7 is the intended form)."""
@@ -294,6 +302,7 @@ class Group:
     returns: torch.Tensor = None               # R̂_t
     z_s: Optional[torch.Tensor] = None         # D^s: zˢ for L^{ppo,s}, detached
     z_t: Optional[torch.Tensor] = None         # D^s: zᵗ, the target of L_mse, detached
+    a_t: Optional[torch.Tensor] = None         # not in the paper: D^s's actor means on zᵗ, L_act's target, detached
     ref_actions: Optional[torch.Tensor] = None     # not in the paper: HopAids' reference actions
 
     def __len__(self) -> int:
@@ -458,6 +467,8 @@ class DynaWM:
         # lines 14-18: student epochs on D^s (rma and robust have no student group)
         if len(D_s):
             D_s.z_t = self.teacher_targets(D_s)                    # zᵗ for L_mse, detached: θᵗ is fixed from here
+            if alg["lambda_action"] > 0:                           # not in the paper: L_act's targets
+                D_s.a_t = self.agent.actor(D_s.z_t, D_s.obs).detach()
             for epoch in range(alg["student_epochs"]):
                 for (mb_s,) in minibatches(alg["student_minibatches"], D_s):
                     logs.add(self.student_step(mb_s))              # line 16: θˢ, ξ on L_moment + λ·L_mse (eqs. 8-9)
@@ -521,6 +532,9 @@ class DynaWM:
     def student_step(self, mb_s: Group) -> dict:
         """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone)."""
         losses = loss_student(self.agent, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
+        if mb_s.a_t is not None:            # not in the paper (algorithm.lambda_action): the teacher's actions
+            losses["loss_action"] = loss_action(self.agent, mb_s.hist, mb_s.obs, mb_s.a_t)
+            losses["loss_student"] = losses["loss_student"] + self.alg["lambda_action"] * losses["loss_action"]
         self._step("student", "loss_student", losses["loss_student"])
         return {tag: L.item() for tag, L in losses.items()}
 

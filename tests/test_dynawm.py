@@ -212,6 +212,31 @@ def test_student_losses_reach_student_and_predictor_never_teacher():
         assert all(g is None for g in _grads(m))
 
 
+def test_action_targets_by_hand_and_they_move_the_student_encoder_alone():
+    """Not in the paper (algorithm.lambda_action): L_act = mean over rows of ‖π(zˢ, o) − π(zᵗ, o)‖², zero where the
+    student latent is the teacher's; in an update only θˢ (and ξ, θ̂ˢ) move, and the term is logged."""
+    cfg, ag, tr = make()
+    h, o = torch.randn(5, H, NUM_OBS), torch.randn(5, NUM_OBS)
+    with torch.no_grad():
+        z_s = ag.student_encoder(h)
+        a_t = ag.actor(z_s, o) + torch.tensor([1.0, -2.0, 0.0, 0.5])      # a target 1² + 2² + 0.5² = 5.25 away
+    assert D.loss_action(ag, h, o, a_t).item() == pytest.approx(5.25, rel=1e-5)
+    with torch.no_grad():
+        a_t = ag.actor(z_s, o)
+    assert D.loss_action(ag, h, o, a_t).item() == pytest.approx(0.0, abs=1e-10)
+    cfg, ag, tr = make(8, "algorithm.lr_ppo=0.0", "algorithm.lr_wm=0.0", "algorithm.desired_kl=null",
+                       "algorithm.lambda_action=2.0", "algorithm.momentum_target=false")   # w/o MT: L_mse + 2 L_act
+    buf = _rollout(tr, FakeEnv())
+    snaps = {n: _snapshot(getattr(ag, n)) for n in ("teacher_encoder", "actor", "critic", "student_encoder")}
+    logs = tr.update(buf)
+    assert logs["loss_action"] > 0
+    assert logs["loss_student"] == pytest.approx(logs["loss_mse"] + 2.0 * logs["loss_action"], rel=1e-5)
+    for n in ("teacher_encoder", "actor", "critic"):
+        assert _same(getattr(ag, n), snaps[n]), n
+    assert not _same(ag.student_encoder, snaps["student_encoder"])
+    assert "loss_action" not in make()[2].update(_rollout(make()[2], FakeEnv()))    # 0: the paper's student step
+
+
 def _snapshot(module):
     return [p.detach().clone() for p in module.parameters()]
 
