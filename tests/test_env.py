@@ -915,3 +915,14 @@ def test_without_privileged_input_the_observations_are_the_same():
         ob, _, _, ib = b.step(act)
     np.testing.assert_array_equal(oa["obs_history"], ob["obs_history"])
     assert ia["final_privileged"] is not None and ib["final_privileged"] is None
+
+
+def test_the_standup_probe_scores_motions_and_refuses_a_bad_state(capsys):
+    """standup_probe.py: one search iteration of 4 motions from the back gives a score in (-1, 1] (1 = upright at
+    nominal height) and an upright count within the robots; a state that does not exist is one line, exit 2."""
+    import standup_probe
+    (best, upright), = standup_probe.search("back", 4, 1, 2)
+    assert -1.0 < best <= 1.0 and 0 <= upright <= 4
+    with pytest.raises(SystemExit) as e:
+        standup_probe.main(["--states", "back,sideways"])
+    assert e.value.code == 2 and "--states takes front,back,left,right, got 'back,sideways'" in capsys.readouterr().err
