@@ -9,6 +9,10 @@ Its columns: check_<policy>_<riser cm>cm_<tread cm>cm (success %, the top reache
 tracking, fraction of its maximum), check_<policy>_flat_fell (%) and check_<policy>_standup (% upright within
 5 s, over the four states). evaluate.py is imported inside the function:
 evaluate imports torch, mujoco and matplotlib lazily, and train.py only needs it when a check runs.
+
+The same check of saved checkpoints, one line each (for screens, with more robots a stairs cell):
+
+    python checks.py CKPT [CKPT ...] [--agents 64] [--policy student]
 """
 from __future__ import annotations
 
@@ -36,8 +40,9 @@ def policies_of(agent) -> list:
     return [p for p, enc in (("teacher", agent.teacher_encoder), ("student", agent.student_encoder)) if enc is not None]
 
 
-def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
+def training_check(agent, cfg_env: dict, layouts: dict, policies=None, stairs_agents: int = None) -> dict:
     """One check of the agent as it stands (no gradient, no normalizer update): a dict of check_columns.
+    `policies` (default: policies_of(agent)) and `stairs_agents` (default: CHECK's) for the command line.
 
     `layouts`: the env's obs_layout, privileged_layout and num_actions (what evaluate.make_env checks against). The
     physics uses the training's env.sim.nthread, so that a training beside another keeps to its cores.
@@ -53,8 +58,8 @@ def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
     flat = threads + (f"env.commands.lin_vel_x={table4['lin_vel_x']}", f"env.commands.heading={table4['heading']}",
                       f"env.commands.ang_vel_z={table4['ang_vel_z']}")
     out = {}
-    for policy in policies_of(agent):
-        res = evaluate.run_stairs(agent, policy, layouts, cfg_env, lanes, CHECK["stairs_agents"],
+    for policy in policies or policies_of(agent):
+        res = evaluate.run_stairs(agent, policy, layouts, cfg_env, lanes, stairs_agents or CHECK["stairs_agents"],
                                   PROTOCOL["command_vx_m_s"], CHECK["seed"], noise=True, overrides=threads)
         for i, lane in enumerate(lanes):
             won = res["outcome"][res["lane"] == i] == OUTCOME_SUCCESS
@@ -68,3 +73,34 @@ def training_check(agent, cfg_env: dict, layouts: dict) -> dict:
                  for st in PROTOCOL["recovery"]["states"]]
         out[f"check_{policy}_standup"] = 100.0 * float(np.concatenate(stood).mean())
     return {k: round(v, 2) if isinstance(v, float) else v for k, v in out.items() if np.isfinite(v)}
+
+
+def main(argv=None) -> int:
+    """CLI: the in-training check of saved checkpoints, one line of columns each."""
+    import argparse
+    import torch
+    import checkpoint
+    from config import upgrade_config
+    p = argparse.ArgumentParser(description="The in-training check (checks.py) of saved checkpoints.")
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT")
+    p.add_argument("--agents", type=int, default=CHECK["stairs_agents"], help="robots a stairs cell (default 16)")
+    p.add_argument("--policy", choices=("teacher", "student"), help="default: each the checkpoint has")
+    a = p.parse_args(argv)
+    if a.agents < 1:
+        p.error(f"--agents must be >= 1, got {a.agents}")
+    torch.set_num_threads(1)
+    for path in a.checkpoints:
+        try:
+            ckpt = checkpoint.read_checkpoint(path)
+        except (OSError, ValueError) as e:
+            p.error(f"{path}: {e}")
+        agent = checkpoint.build_agent(ckpt).eval()
+        cfg_env = upgrade_config(ckpt["config"])[0]["env"]
+        cfg_env["sim"]["nthread"] = 1
+        cols = training_check(agent, cfg_env, ckpt, [a.policy] if a.policy else None, a.agents)
+        print(path, ckpt["iteration"], " ".join(f"{k}={v}" for k, v in cols.items()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

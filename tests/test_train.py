@@ -347,6 +347,19 @@ def test_the_in_training_check_writes_its_columns_and_panel(tmp_path):
     assert not [c for c in rows(_tiny_run(tmp_path))[0] if c.startswith("check_")]   # 0: no check, no column
 
 
+def test_the_check_of_a_saved_checkpoint_prints_its_columns(tmp_path, capsys):
+    """python checks.py CKPT --agents 2 --policy student: one line, the checkpoint's iteration and the student's
+    columns alone; --agents 0 is one line, exit 2."""
+    d = _tiny_run(tmp_path)
+    ckpt = os.path.join(d, "checkpoints", "last.pt")
+    assert checks.main([ckpt, "--agents", "2", "--policy", "student"]) == 0
+    out = capsys.readouterr().out.split()
+    assert out[:2] == [ckpt, "1"] and sorted(c.split("=")[0] for c in out[2:]) == sorted(checks.check_columns(["student"]))
+    with pytest.raises(SystemExit) as e:
+        checks.main([ckpt, "--agents", "0"])
+    assert e.value.code == 2 and "--agents must be >= 1, got 0" in capsys.readouterr().err
+
+
 def _tiny_run(tmp_path):
     d = str(tmp_path / "nocheck")
     assert main_in_process("--iterations", "1", "--run-dir", d, "--set", "runner.check_interval=0") == 0
