@@ -354,7 +354,8 @@ def test_the_check_of_a_saved_checkpoint_prints_its_columns(tmp_path, capsys):
     ckpt = os.path.join(d, "checkpoints", "last.pt")
     assert checks.main([ckpt, "--agents", "2", "--policy", "student"]) == 0
     out = capsys.readouterr().out.split()
-    assert out[:2] == [ckpt, "1"] and sorted(c.split("=")[0] for c in out[2:]) == sorted(checks.check_columns(["student"]))
+    assert out[:2] == [ckpt, "1"]
+    assert sorted(c.split("=")[0] for c in out[2:]) == sorted(checks.check_columns(["student"]))
     with pytest.raises(SystemExit) as e:
         checks.main([ckpt, "--agents", "0"])
     assert e.value.code == 2 and "--agents must be >= 1, got 0" in capsys.readouterr().err
