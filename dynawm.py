@@ -302,7 +302,7 @@ class Group:
     returns: torch.Tensor = None               # R̂_t
     z_s: Optional[torch.Tensor] = None         # D^s: zˢ for L^{ppo,s}, detached
     z_t: Optional[torch.Tensor] = None         # D^s: zᵗ, the target of L_mse, detached
-    a_t: Optional[torch.Tensor] = None         # not in the paper: D^s's actor means on zᵗ, L_act's target, detached
+    a_t: Optional[torch.Tensor] = None         # D^s: the actor's means on zᵗ, detached (L_act, logged; not in the paper)
     ref_actions: Optional[torch.Tensor] = None     # not in the paper: HopAids' reference actions
 
     def __len__(self) -> int:
@@ -467,8 +467,8 @@ class DynaWM:
         # lines 14-18: student epochs on D^s (rma and robust have no student group)
         if len(D_s):
             D_s.z_t = self.teacher_targets(D_s)                    # zᵗ for L_mse, detached: θᵗ is fixed from here
-            if alg["lambda_action"] > 0:                           # not in the paper: L_act's targets
-                D_s.a_t = self.agent.actor(D_s.z_t, D_s.obs).detach()
+            with torch.no_grad():                                  # the teacher's actions: L_act's targets (logged;
+                D_s.a_t = self.agent.actor(D_s.z_t, D_s.obs)       # a loss only with lambda_action > 0)
             for epoch in range(alg["student_epochs"]):
                 for (mb_s,) in minibatches(alg["student_minibatches"], D_s):
                     logs.add(self.student_step(mb_s))              # line 16: θˢ, ξ on L_moment + λ·L_mse (eqs. 8-9)
@@ -532,9 +532,12 @@ class DynaWM:
     def student_step(self, mb_s: Group) -> dict:
         """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone)."""
         losses = loss_student(self.agent, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
-        if mb_s.a_t is not None:            # not in the paper (algorithm.lambda_action): the teacher's actions
+        if self.alg["lambda_action"] > 0:   # not in the paper (algorithm.lambda_action): the teacher's actions
             losses["loss_action"] = loss_action(self.agent, mb_s.hist, mb_s.obs, mb_s.a_t)
             losses["loss_student"] = losses["loss_student"] + self.alg["lambda_action"] * losses["loss_action"]
+        else:                               # the student-teacher action gap, logged in every run
+            with torch.no_grad():
+                losses["loss_action"] = loss_action(self.agent, mb_s.hist, mb_s.obs, mb_s.a_t)
         self._step("student", "loss_student", losses["loss_student"])
         return {tag: L.item() for tag, L in losses.items()}
 

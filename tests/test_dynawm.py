@@ -234,7 +234,9 @@ def test_action_targets_by_hand_and_they_move_the_student_encoder_alone():
     for n in ("teacher_encoder", "actor", "critic"):
         assert _same(getattr(ag, n), snaps[n]), n
     assert not _same(ag.student_encoder, snaps["student_encoder"])
-    assert "loss_action" not in make()[2].update(_rollout(make()[2], FakeEnv()))    # 0: the paper's student step
+    cfg, ag, tr = make(8, "algorithm.momentum_target=false")       # 0: the paper's student step, the gap only logged
+    logs = tr.update(_rollout(tr, FakeEnv()))
+    assert logs["loss_action"] > 0 and logs["loss_student"] == pytest.approx(logs["loss_mse"], rel=1e-6)
 
 
 def _snapshot(module):
@@ -337,8 +339,8 @@ def test_every_variant_updates_with_its_own_losses():
         assert all(math.isfinite(v) for v in logs.values()), m
         tags[m] = {k for k in logs if k.startswith("loss_")}
     assert tags["dynawm"] == {"loss_pred", "loss_ppo_t", "loss_ppo_s", "loss_value", "loss_mse", "loss_moment",
-                              "loss_student"}
-    assert tags["cts"] == {"loss_ppo_t", "loss_ppo_s", "loss_value", "loss_mse", "loss_student"}
+                              "loss_student", "loss_action"}
+    assert tags["cts"] == {"loss_ppo_t", "loss_ppo_s", "loss_value", "loss_mse", "loss_student", "loss_action"}
     assert tags["rma"] == tags["robust"] == {"loss_ppo_t", "loss_value"}
     # robust: PPO trains its history encoder, and the critic sees the history
     _, ag, tr = make(8, *METHODS_OFF["robust"])
