@@ -89,11 +89,13 @@ def main(argv=None) -> int:
     if a.agents < 1:
         p.error(f"--agents must be >= 1, got {a.agents}")
     torch.set_num_threads(1)
-    for path in a.checkpoints:
+    ckpts = {}
+    for path in a.checkpoints:          # every file read before the first check runs
         try:
-            ckpt = checkpoint.read_checkpoint(path)
+            ckpts[path] = checkpoint.read_checkpoint(path)
         except (OSError, ValueError) as e:
-            p.error(f"{path}: {e}")
+            p.error(str(e))
+    for path, ckpt in ckpts.items():
         agent = checkpoint.build_agent(ckpt).eval()
         cfg_env = upgrade_config(ckpt["config"])[0]["env"]
         cfg_env["sim"]["nthread"] = 1

@@ -56,8 +56,9 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
-    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef", "hop_bc_anchor",
-                                           "student_epochs", "lr_ppo", "lr_wm", "lr_student", "lr_hop_bc")},
+    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
+                                           "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
+                                           "lr_hop_bc")},
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
                                            "num_steps")},
     **{f"runner.{k}": _ONE_UP for k in ("num_envs", "iterations", "save_interval", "pc_corr_samples")},

@@ -530,7 +530,8 @@ class DynaWM:
         return self.agent.teacher_encoder(D_s.priv)
 
     def student_step(self, mb_s: Group) -> dict:
-        """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone)."""
+        """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone), plus
+        λ_act·L_act where algorithm.lambda_action > 0 (not in the paper); L_act is logged either way."""
         losses = loss_student(self.agent, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
         if self.alg["lambda_action"] > 0:   # not in the paper (algorithm.lambda_action): the teacher's actions
             losses["loss_action"] = loss_action(self.agent, mb_s.hist, mb_s.obs, mb_s.a_t)

@@ -349,7 +349,7 @@ def test_the_in_training_check_writes_its_columns_and_panel(tmp_path):
 
 def test_the_check_of_a_saved_checkpoint_prints_its_columns(tmp_path, capsys):
     """python checks.py CKPT --agents 2 --policy student: one line, the checkpoint's iteration and the student's
-    columns alone; --agents 0 is one line, exit 2."""
+    columns alone; --agents 0 and a missing file are one line, exit 2, before any check."""
     d = _tiny_run(tmp_path)
     ckpt = os.path.join(d, "checkpoints", "last.pt")
     assert checks.main([ckpt, "--agents", "2", "--policy", "student"]) == 0
@@ -359,6 +359,10 @@ def test_the_check_of_a_saved_checkpoint_prints_its_columns(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         checks.main([ckpt, "--agents", "0"])
     assert e.value.code == 2 and "--agents must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:                  # a missing file: before the first check runs
+        checks.main([ckpt, str(tmp_path / "missing.pt")])
+    captured = capsys.readouterr()
+    assert e.value.code == 2 and "checkpoint not found" in captured.err and not captured.out
 
 
 def _tiny_run(tmp_path):
