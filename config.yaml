@@ -261,8 +261,8 @@ schedules:
       until: 400
       new_env: false
       set:                    # upright starts, a fall ends the episode, as checkpoints/dynawm.pt trained: §IV-A's
-        - env.init.fallen_prob=0.0          # fallen starts kept the paper's recipe from balancing, and fine-tunes did
-        - env.termination.down_time_s=0.0   # not learn to get up (docs/experiments.md#getting-up)
+        - env.init.fallen_prob=0.0          # fallen starts delayed balancing from scratch, and no run learned
+        - env.termination.down_time_s=0.0   # to get up (docs/experiments.md#getting-up)
     - name: ride              # every robot on box-stair lanes, where it executes the reference hop (action mix
       until: 1200             # β_mix = 1, algorithm.hop_mix) and is paid for the metres it climbs
       new_env: true
