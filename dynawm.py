@@ -218,12 +218,12 @@ def loss_pred(agent: Agent, s_n, a, s_next_n, valid) -> torch.Tensor:
     return (s_hat - target).square().sum(-1).sum() / valid.sum().clamp(min=1)
 
 
-def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
+def loss_student(agent: Agent, z_s, h_n, z_t, lam: float) -> dict:
     """Alg. 1 line 16: L_s = L_moment + λ·L_mse (with momentum target), or L_mse alone (w/o MT, CTS).
 
-    z_t is the detached teacher latent. The target branch runs under no_grad: only θˢ and ξ get gradients.
+    z_s = E_θˢ(o_{t:t-H}) of the history h_n, with its gradient; z_t is the detached teacher latent. The target
+    branch runs under no_grad: only θˢ and ξ get gradients.
     """
-    z_s = agent.student_encoder(h_n)
     out = {"loss_mse": l_mse(z_s, z_t)}
     if agent.momentum:
         with torch.no_grad():
@@ -235,11 +235,11 @@ def loss_student(agent: Agent, h_n, z_t, lam: float) -> dict:
     return out
 
 
-def loss_action(agent: Agent, h_n, obs_n, a_t) -> torch.Tensor:
+def loss_action(agent: Agent, z_s, obs_n, a_t) -> torch.Tensor:
     """Not in the paper (algorithm.lambda_action): L_act = ‖π(zˢ, o_t) − π(zᵗ, o_t)‖², the actor's mean on the
     student latent against its mean on the teacher latent (a_t, detached) over the students' own rows: the latent
     error weighed by what it changes in the action. Only θˢ steps on it (the student optimizer)."""
-    return (agent.actor(agent.student_encoder(h_n), obs_n) - a_t).square().sum(-1).mean()
+    return (agent.actor(z_s, obs_n) - a_t).square().sum(-1).mean()
 
 
 @torch.no_grad()
@@ -466,9 +466,7 @@ class DynaWM:
 
         # lines 14-18: student epochs on D^s (rma and robust have no student group)
         if len(D_s):
-            D_s.z_t = self.teacher_targets(D_s)                    # zᵗ for L_mse, detached: θᵗ is fixed from here
-            with torch.no_grad():                                  # the teacher's actions: L_act's targets (logged;
-                D_s.a_t = self.agent.actor(D_s.z_t, D_s.obs)       # a loss only with lambda_action > 0)
+            D_s.z_t, D_s.a_t = self.teacher_targets(D_s)           # zᵗ for L_mse (and π(zᵗ)), detached from here
             for epoch in range(alg["student_epochs"]):
                 for (mb_s,) in minibatches(alg["student_minibatches"], D_s):
                     logs.add(self.student_step(mb_s))              # line 16: θˢ, ξ on L_moment + λ·L_mse (eqs. 8-9)
@@ -525,20 +523,24 @@ class DynaWM:
         return {"loss_value": L_value.item()}
 
     @torch.no_grad()
-    def teacher_targets(self, D_s: Group) -> torch.Tensor:
-        """zᵗ = E_θᵗ(s_t) of every student row, the target of L_mse, detached: θᵗ is fixed from line 14 on."""
-        return self.agent.teacher_encoder(D_s.priv)
+    def teacher_targets(self, D_s: Group) -> tuple:
+        """zᵗ = E_θᵗ(s_t) of every student row, the target of L_mse, detached: θᵗ is fixed from line 14 on; and the
+        actor's means on it, the teacher's actions (L_act, not in the paper: logged, a loss with lambda_action > 0);
+        the actor too is fixed from line 14 on."""
+        z_t = self.agent.teacher_encoder(D_s.priv)
+        return z_t, self.agent.actor(z_t, D_s.obs)
 
     def student_step(self, mb_s: Group) -> dict:
         """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone), plus
         λ_act·L_act where algorithm.lambda_action > 0 (not in the paper); L_act is logged either way."""
-        losses = loss_student(self.agent, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
+        z_s = self.agent.student_encoder(mb_s.hist)                      # zˢ = E_θˢ(o_{t:t-H})
+        losses = loss_student(self.agent, z_s, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
         if self.alg["lambda_action"] > 0:   # not in the paper (algorithm.lambda_action): the teacher's actions
-            losses["loss_action"] = loss_action(self.agent, mb_s.hist, mb_s.obs, mb_s.a_t)
+            losses["loss_action"] = loss_action(self.agent, z_s, mb_s.obs, mb_s.a_t)
             losses["loss_student"] = losses["loss_student"] + self.alg["lambda_action"] * losses["loss_action"]
         else:                               # the student-teacher action gap, logged in every run
             with torch.no_grad():
-                losses["loss_action"] = loss_action(self.agent, mb_s.hist, mb_s.obs, mb_s.a_t)
+                losses["loss_action"] = loss_action(self.agent, z_s, mb_s.obs, mb_s.a_t)
         self._step("student", "loss_student", losses["loss_student"])
         return {tag: L.item() for tag, L in losses.items()}
 

@@ -17,10 +17,7 @@ import config
 import env as envmod
 import recovery
 from report import PROTOCOL
-
-LEG_LO = np.array([-0.384, -1.4, -0.3, -1.0, -0.384, -1.4, -0.3, -1.0])   # robot.xml's joint ranges (rad); wheels:
-LEG_HI = np.array([1.396, 1.2, 2.4, 1.0, 1.396, 1.2, 2.4, 1.0])            # actions in [-1, 1]
-LEG = np.array([1, 1, 1, 0, 1, 1, 1, 0], bool)
+from robot import JOINT_NAMES, WHEEL
 
 
 def search(state: str, n: int, iterations: int, k: int, seed: int = 0) -> list:
@@ -31,15 +28,19 @@ def search(state: str, n: int, iterations: int, k: int, seed: int = 0) -> list:
     default = np.array(ctl["default_joint_pos"])
     rng = np.random.default_rng(seed)
     e = envmod.WheelLeggedEnv(recovery.recovery_env_cfg(cfg, state), n, seed=1, privileged=False)
+    lo, hi = np.array([e.model.joint(j).range for j in JOINT_NAMES]).T    # the legs' joint ranges (rad) ...
+    lo[WHEEL], hi[WHEEL] = -1.0, 1.0                                      # ... and the wheels' actions
+    leg = np.ones(len(JOINT_NAMES), bool)
+    leg[WHEEL] = False
     steps = recovery.recovery_steps(e.dt)
-    mu = np.concatenate([np.tile((LEG_LO + LEG_HI) / 2, k), np.full(k, 40.0)])      # hold times in policy steps
-    sd = np.concatenate([np.tile((LEG_HI - LEG_LO) / 2, k), np.full(k, 25.0)])
+    mu = np.concatenate([np.tile((lo + hi) / 2, k), np.full(k, 40.0)])      # hold times in policy steps
+    sd = np.concatenate([np.tile((hi - lo) / 2, k), np.full(k, 25.0)])
     out = []
     for _ in range(iterations):
         x = rng.normal(mu, sd, (n, mu.size))
-        tgt = np.clip(x[:, :8 * k].reshape(n, k, 8), LEG_LO, LEG_HI).transpose(1, 0, 2)
+        tgt = np.clip(x[:, :8 * k].reshape(n, k, 8), lo, hi).transpose(1, 0, 2)
         ends = np.cumsum(np.clip(x[:, 8 * k:], 5, 150).astype(int).T, 0)
-        act = np.where(LEG, (tgt - default) / ctl["leg_action_scale"], tgt).astype(np.float32)
+        act = np.where(leg, (tgt - default) / ctl["leg_action_scale"], tgt).astype(np.float32)
         e.reset()
         score, ever = np.full(n, -9.0), np.zeros(n, bool)
         for t in range(steps):

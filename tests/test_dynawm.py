@@ -202,7 +202,7 @@ def test_student_losses_reach_student_and_predictor_never_teacher():
     h, s = torch.randn(9, H, NUM_OBS), torch.randn(9, NUM_PRIV)
     with torch.no_grad():
         z_t = ag.teacher_encoder(s)
-    parts = D.loss_student(ag, h, z_t, lam=0.5)
+    parts = D.loss_student(ag, ag.student_encoder(h), h, z_t, lam=0.5)
     parts["loss_student"].backward()
     assert parts["loss_student"].item() == pytest.approx(parts["loss_moment"].item() + 0.5 * parts["loss_mse"].item(),
                                                          rel=1e-6)
@@ -220,10 +220,10 @@ def test_action_targets_by_hand_and_they_move_the_student_encoder_alone():
     with torch.no_grad():
         z_s = ag.student_encoder(h)
         a_t = ag.actor(z_s, o) + torch.tensor([1.0, -2.0, 0.0, 0.5])      # a target 1² + 2² + 0.5² = 5.25 away
-    assert D.loss_action(ag, h, o, a_t).item() == pytest.approx(5.25, rel=1e-5)
+    assert D.loss_action(ag, z_s, o, a_t).item() == pytest.approx(5.25, rel=1e-5)
     with torch.no_grad():
         a_t = ag.actor(z_s, o)
-    assert D.loss_action(ag, h, o, a_t).item() == pytest.approx(0.0, abs=1e-10)
+    assert D.loss_action(ag, z_s, o, a_t).item() == pytest.approx(0.0, abs=1e-10)
     cfg, ag, tr = make(8, "algorithm.lr_ppo=0.0", "algorithm.lr_wm=0.0", "algorithm.desired_kl=null",
                        "algorithm.lambda_action=2.0", "algorithm.momentum_target=false")   # w/o MT: L_mse + 2 L_act
     buf = _rollout(tr, FakeEnv())
