@@ -54,7 +54,8 @@ NULLABLE = {"runner.iterations": int, "runner.max_wall_min": float, "runner.sche
 _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None), (0.0, None, True, None), \
     (1, None, True, None)
 BOUNDS = {
-    **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate")},
+    **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate",
+                                         "standup_mix")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
@@ -215,6 +216,9 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_touch": CURRENT,     # unused with the distance cue
     "env.rewards.hop_ref_times": CURRENT,
     "algorithm.lambda_action": 0.0,           # the student learned from L_moment + λ·L_mse alone
+    "algorithm.standup_mix": 0.0,             # no reference stand-up
+    "algorithm.standup_mix_iterations": CURRENT,   # unused when standup_mix is 0
+    "algorithm.standup_ref": CURRENT,
 }
 
 

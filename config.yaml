@@ -189,6 +189,11 @@ algorithm:
   hop_mix_iterations: [0, 0]  # absolute iterations: β_mix = hop_mix up to the first, linearly 0 at the second
   hop_mix_gate: 0.0           # not in the paper (0 = no gate): the anneal advances only while the running climb is at
                               # least this fraction of its best since the anneal began (stair_aids.HopMixAnneal)
+  standup_mix: 0.0            # not in the paper (0 = the paper): β of the reference stand-up's action mix: a robot whose
+                              # episode started lying executes (1 - β)·a + β·a_ref while its state's motion plays
+                              # (standup_ref.py; docs/choices.md#reference-standup)
+  standup_mix_iterations: [0, 0]   # absolute iterations: β = standup_mix up to the first, linearly 0 at the second
+  standup_ref: standup_refs.json   # the motions, one per lying state (python standup_probe.py --save FILE)
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]

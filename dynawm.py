@@ -408,12 +408,13 @@ class DynaWM:
         return mean
 
     @torch.no_grad()
-    def collect(self, env, obs: dict, buf: Rollout = None, on_step=None, mix: float = 0.0):
+    def collect(self, env, obs: dict, buf: Rollout = None, on_step=None, mix: float = 0.0, standup_mix: float = 0.0):
         """Run num_steps control steps of every robot; returns (buffer, next obs dict).
 
         Normalizer stats are updated with each step's raw o_t and s_t before normalizing (rsl_rl style).
         on_step(obs, reward, done, info) is called after each env.step (episode bookkeeping in train.py).
-        mix: not in the paper, the weight of HopAids' action mix (hop_mix_weight; 0, the paper, mixes nothing).
+        mix, standup_mix: not in the paper, the weights of HopAids' action mixes with the reference hop and the
+        reference stand-up (hop_mix_weight; 0, the paper, mixes nothing).
         """
         ag, T = self.agent, self.alg["num_steps"]
         buf = buf or Rollout(ag, T, env.num_envs, env.num_actions, self.device)
@@ -432,7 +433,7 @@ class DynaWM:
             if buf.priv is not None:
                 buf.priv[t] = s_n
             buf.terrain_label[t] = env.terrain_label
-            executed = self.aids.execute(env, buf, t, action, mix)    # not in the paper (HopAids); idle: `action`
+            executed = self.aids.execute(env, buf, t, action, mix, standup_mix)   # not in the paper; idle: `action`
             obs, reward, done, info = env.step(executed.cpu().numpy())
             buf.rewards[t], buf.dones[t] = self._to(reward), self._to(done).float()
             final = self._to(info["final_privileged"])

@@ -16,6 +16,7 @@ import numpy as np
 
 from config import ConfigError
 from robot import HIP, KNEE
+from standup_ref import StandupReference
 
 if TYPE_CHECKING:                       # type hints only: dynawm.py imports this file, and env.py needs no torch
     import torch
@@ -275,18 +276,19 @@ def hop_anchor_loss(mean: torch.Tensor, ref: torch.Tensor, old_mean: torch.Tenso
     return gap.square().sum() / free.sum().clamp(min=1)
 
 
-def hop_mix_weight(alg: dict, iteration: int) -> float:
+def hop_mix_weight(alg: dict, iteration: int, key: str = "hop_mix") -> float:
     """Not in the paper: the weight β_mix of the reference-hop action mix (algorithm.hop_mix) at `iteration`:
     hop_mix up to hop_mix_iterations[0], then linearly down to 0 at hop_mix_iterations[1]. The iterations are
-    absolute, so a resumed run continues the schedule where it stood."""
-    beta0, span = alg["hop_mix"], alg["hop_mix_iterations"]
+    absolute, so a resumed run continues the schedule where it stood. key="standup_mix": the same for the reference
+    stand-up's mix (algorithm.standup_mix, standup_mix_iterations; standup_ref.py)."""
+    beta0, span = alg[key], alg[f"{key}_iterations"]
     if not (isinstance(span, (list, tuple)) and len(span) == 2):
-        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end], got {span!r}")
+        raise ValueError(f"algorithm.{key}_iterations must be [start, end], got {span!r}")
     start, end = span
     if isinstance(beta0, bool) or not isinstance(beta0, (int, float)) or not 0.0 <= beta0 <= 1.0:
-        raise ValueError(f"algorithm.hop_mix must be in [0, 1], got {beta0!r}")
+        raise ValueError(f"algorithm.{key} must be in [0, 1], got {beta0!r}")
     if start > end:
-        raise ValueError(f"algorithm.hop_mix_iterations must be [start, end] with start <= end, got {[start, end]}")
+        raise ValueError(f"algorithm.{key}_iterations must be [start, end] with start <= end, got {[start, end]}")
     if beta0 == 0.0 or iteration >= end:
         return 0.0
     if iteration <= start:
@@ -336,7 +338,8 @@ class HopMixAnneal:
 
 
 class HopAids:
-    """Not in the paper: the action mix and the imitation step toward env.hop_ref_actions.
+    """Not in the paper: the action mix and the imitation step toward env.hop_ref_actions; the reference
+    stand-up's action mix (standup_ref.py).
 
     execute (in collect): where the reference hop is defined, the robots execute (1 - mix)·a + mix·a_ref, a part of
     the environment for PPO: the buffer keeps the policy's own a_t. imitation_step (in update, hop_bc_coef > 0):
@@ -347,25 +350,41 @@ class HopAids:
     def __init__(self, agent: Agent, alg: dict, step):
         self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
         self.imitates = bool(alg["hop_bc_coef"])
+        self.standup = None                                      # (fallen states, StandupReference), when mixed
 
     def imitation_params(self, ppo_params: list) -> list:
         """The imitation step's networks: the PPO step's, or with hop_bc_actor_only the actor θ and std alone, so
         that θᵗ, and with it the critic's input and the students' target zᵗ, stays with the paper's losses."""
         return list(self.agent.actor.parameters() if self.alg["hop_bc_actor_only"] else ppo_params)
 
-    def execute(self, env, buf: Rollout, t: int, action: torch.Tensor, mix: float) -> torch.Tensor:
-        """The action the robots execute at step t: `action`, mixed with the reference where it is defined when
-        mix > 0; stores the reference of the state the action is taken in when buf.ref_actions is kept (the
-        imitation step keeps it)."""
+    def execute(self, env, buf: Rollout, t: int, action: torch.Tensor, mix: float,
+                standup_mix: float = 0.0) -> torch.Tensor:
+        """The action the robots execute at step t: `action`, mixed with the reference hop where it is defined when
+        mix > 0, and with the reference stand-up where it plays when standup_mix > 0 (standup_ref.py); stores the
+        reference hop of the state the action is taken in when buf.ref_actions is kept (the imitation step keeps
+        it)."""
         import torch
         if self.imitates and buf.ref_actions is None:
             buf.ref_actions = torch.full(buf.actions.shape, float("nan"), device=action.device)
-        if buf.ref_actions is None and not mix:
-            return action
-        ref = torch.as_tensor(env.hop_ref_actions(), device=action.device).float()
-        if buf.ref_actions is not None:
-            buf.ref_actions[t] = ref
-        return action if not mix else torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
+        executed = action
+        if buf.ref_actions is not None or mix:
+            ref = torch.as_tensor(env.hop_ref_actions(), device=action.device).float()
+            if buf.ref_actions is not None:
+                buf.ref_actions[t] = ref
+            if mix:
+                executed = torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
+        if standup_mix:
+            ref = torch.as_tensor(self._standup(env).actions_for(env.start_state, env.episode_step, env.stood_up),
+                                  device=action.device).float()
+            executed = torch.where(torch.isnan(ref), executed, (1 - standup_mix) * executed + standup_mix * ref)
+        return executed
+
+    def _standup(self, env) -> StandupReference:
+        """The reference stand-up for env's lying states (loaded once per list of states)."""
+        states = tuple(env.cfg["init"]["fallen_states"])
+        if self.standup is None or self.standup[0] != states:
+            self.standup = (states, StandupReference(self.alg["standup_ref"], list(states)))
+        return self.standup[1]
 
     def imitation_step(self, mb_t: Group) -> dict:
         """Imitate the reference hop where it is defined, a step of its own optimizer at a fixed rate, so that the KL

@@ -1,6 +1,7 @@
 """Can robot.xml get up at all? A physics probe of §IV-A's four lying states, no policy involved (not in the paper).
 
     python standup_probe.py [--robots 256] [--iterations 10] [--keyframes 4] [--states front,back,left,right]
+                            [--save standup_refs.json]
 
 Per state, a cross-entropy search over open-loop motions: each robot plays its own sequence of K keyframes (the six
 leg position targets within the joint ranges, the two wheel actions, a hold time each), the last one held to the end.
@@ -8,8 +9,14 @@ Score of a motion: the largest min(h / h_nominal, 1) - |g_xy| over the stand-up 
 height; h the base height above the ground). Each iteration refits the search to its best tenth and prints its best
 score and how many motions were upright by the stand-up rule (|g_xy| < 0.3, h >= 0.8 h_nominal) at some step. An
 open-loop motion cannot then balance: this shows that getting up is possible, not how well a policy does it.
+
+At the end, the search's mean and its last iteration's best motions are each replayed from `--robots` fresh lying
+starts (new pose offsets and joint draws); the one upright at some step most often is the state's motion, printed
+with that rate. `--save` writes them as the reference stand-up (standup_ref.py reads it).
 """
 import argparse
+import json
+import sys
 
 import numpy as np
 
@@ -19,40 +26,71 @@ import recovery
 from report import PROTOCOL
 from robot import JOINT_NAMES, WHEEL
 
+CANDIDATES = 8              # the last iteration's best motions replayed beside the mean
 
-def search(state: str, n: int, iterations: int, k: int, seed: int = 0) -> list:
-    """One cross-entropy search from `state`: per iteration (best score, robots upright at some step)."""
-    cfg = config.default_env_config()
-    cfg["sim"]["nthread"] = 1
-    ctl = cfg["control"]
-    default = np.array(ctl["default_joint_pos"])
-    rng = np.random.default_rng(seed)
-    e = envmod.WheelLeggedEnv(recovery.recovery_env_cfg(cfg, state), n, seed=1, privileged=False)
-    lo, hi = np.array([e.model.joint(j).range for j in JOINT_NAMES]).T    # the legs' joint ranges (rad) ...
-    lo[WHEEL], hi[WHEEL] = -1.0, 1.0                                      # ... and the wheels' actions
-    leg = np.ones(len(JOINT_NAMES), bool)
-    leg[WHEEL] = False
-    steps = recovery.recovery_steps(e.dt)
-    mu = np.concatenate([np.tile((lo + hi) / 2, k), np.full(k, 40.0)])      # hold times in policy steps
-    sd = np.concatenate([np.tile((hi - lo) / 2, k), np.full(k, 25.0)])
-    out = []
-    for _ in range(iterations):
-        x = rng.normal(mu, sd, (n, mu.size))
-        tgt = np.clip(x[:, :8 * k].reshape(n, k, 8), lo, hi).transpose(1, 0, 2)
-        ends = np.cumsum(np.clip(x[:, 8 * k:], 5, 150).astype(int).T, 0)
-        act = np.where(leg, (tgt - default) / ctl["leg_action_scale"], tgt).astype(np.float32)
+
+class _Scene:
+    """n robots lying in `state`, flat ground, no noise; motions as (n, P) parameter rows."""
+
+    def __init__(self, state: str, n: int, k: int):
+        cfg = config.default_env_config()
+        cfg["sim"]["nthread"] = 1
+        self.ctl, self.k, self.n = cfg["control"], k, n
+        self.e = envmod.WheelLeggedEnv(recovery.recovery_env_cfg(cfg, state), n, seed=1, privileged=False)
+        lo, hi = np.array([self.e.model.joint(j).range for j in JOINT_NAMES]).T   # the legs' joint ranges (rad) ...
+        lo[WHEEL], hi[WHEEL] = -1.0, 1.0                                          # ... and the wheels' actions
+        self.lo, self.hi = lo, hi
+        self.leg = np.ones(len(JOINT_NAMES), bool)
+        self.leg[WHEEL] = False
+        self.steps = recovery.recovery_steps(self.e.dt)
+
+    def decode(self, x: np.ndarray):
+        """Parameter rows -> (actions (n, K, 8) in the policy's action units, keyframe end steps (n, K))."""
+        k, n = self.k, len(x)
+        tgt = np.clip(x[:, :8 * k].reshape(n, k, 8), self.lo, self.hi)
+        ends = np.cumsum(np.clip(x[:, 8 * k:], 5, 150).astype(int), 1)
+        default = np.array(self.ctl["default_joint_pos"])
+        act = np.where(self.leg, (tgt - default) / self.ctl["leg_action_scale"], tgt).astype(np.float32)
+        return act, ends
+
+    def play(self, x: np.ndarray):
+        """Play the motions `x` (n rows) from fresh lying starts: (score, upright at some step) per robot."""
+        act, ends = self.decode(x)
+        e, n = self.e, len(x)
         e.reset()
         score, ever = np.full(n, -9.0), np.zeros(n, bool)
-        for t in range(steps):
-            e.step(act[np.minimum((t >= ends).sum(0), k - 1), np.arange(n)])
+        for t in range(self.steps):
+            e.step(act[np.arange(n), np.minimum((t >= ends).sum(1), self.k - 1)])
             h = e.base_pos[:, 2] - e.ground_height(e.base_pos[:, 0], e.base_pos[:, 1])
             g = np.linalg.norm(e.projected_gravity[:, :2], axis=1)
             score = np.maximum(score, np.minimum(h / e.nominal_height, 1) - g)
             ever |= e.is_upright()
-        elite = np.argsort(score)[-n // 10:]
-        mu, sd = x[elite].mean(0), x[elite].std(0) + 1e-3
+        return score, ever
+
+
+def search(state: str, n: int, iterations: int, k: int, seed: int = 0) -> list:
+    """One cross-entropy search from `state`: per iteration (best score, robots upright at some step)."""
+    return _search(state, n, iterations, k, seed)[0]
+
+
+def _search(state: str, n: int, iterations: int, k: int, seed: int = 0):
+    """search's history, and the state's motion: (actions (K, 8), end steps (K,), upright rate from fresh starts,
+    the horizon in policy steps)."""
+    s = _Scene(state, n, k)
+    rng = np.random.default_rng(seed)
+    mu = np.concatenate([np.tile((s.lo + s.hi) / 2, k), np.full(k, 40.0)])      # hold times in policy steps
+    sd = np.concatenate([np.tile((s.hi - s.lo) / 2, k), np.full(k, 25.0)])
+    out = []
+    for _ in range(iterations):
+        x = rng.normal(mu, sd, (n, mu.size))
+        score, ever = s.play(x)
+        order = np.argsort(score)
+        mu, sd = x[order[-n // 10:]].mean(0), x[order[-n // 10:]].std(0) + 1e-3
         out.append((float(score.max()), int(ever.sum())))
-    return out
+    candidates = np.vstack([mu, x[order[::-1][:CANDIDATES]]])
+    rates = [float(s.play(np.repeat(c[None], n, 0))[1].mean()) for c in candidates]
+    act, ends = s.decode(candidates[int(np.argmax(rates))][None])
+    return out, (act[0], ends[0], max(rates), s.steps)
 
 
 def main(argv=None) -> None:
@@ -61,16 +99,28 @@ def main(argv=None) -> None:
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--keyframes", type=int, default=4)
     p.add_argument("--states", default=",".join(PROTOCOL["recovery"]["states"]))
+    p.add_argument("--save", default="", help="write each state's motion here (JSON, standup_ref.py's format)")
     a = p.parse_args(argv)
     states = a.states.split(",")
     bad = [s for s in states if s not in PROTOCOL["recovery"]["states"]]
     if bad or min(a.robots, a.iterations, a.keyframes) < 1:
         p.error(f"--states takes {','.join(PROTOCOL['recovery']['states'])}, got {a.states!r}" if bad
                 else "--robots, --iterations and --keyframes must be >= 1")
+    refs = {}
     for state in states:
-        for it, (best, upright) in enumerate(search(state, a.robots, a.iterations, a.keyframes)):
+        history, (act, ends, rate, horizon) = _search(state, a.robots, a.iterations, a.keyframes)
+        for it, (best, upright) in enumerate(history):
             print(f"{state} iteration {it}: best score {best:.2f}, upright at some step {upright} of {a.robots}",
                   flush=True)
+        print(f"{state} motion: upright at some step from {100 * rate:.1f} % of {a.robots} fresh starts", flush=True)
+        refs[state] = {"actions": np.round(act.astype(float), 4).tolist(), "end_steps": ends.tolist(),
+                       "upright_rate": rate, "horizon_steps": horizon}
+    if a.save:
+        with open(a.save, "w") as f:
+            json.dump({"command": " ".join(["python standup_probe.py", *(sys.argv[1:] if argv is None else argv)]),
+                       "keyframes": a.keyframes,
+                       "states": refs}, f)
+        print(f"wrote {a.save}")
 
 
 if __name__ == "__main__":

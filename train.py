@@ -35,6 +35,7 @@ from config import ConfigError, apply_overrides, check_output_dir, load_config, 
 from env import WheelLeggedEnv
 from metrics import pc_correlation
 from stair_aids import HopMixAnneal, hop_mix_weight
+from standup_ref import StandupReference
 
 # --method implies these (§IV-B): CTS has neither world model nor momentum target; rma and robust have no student.
 METHOD_IMPLIES = {"dynawm": {}, "cts": {"wm": "off", "mt": "off"}, "rma": {"wm": "off", "mt": "off"},
@@ -136,6 +137,9 @@ def check_stage_config(cfg: dict) -> None:
     """One-line ConfigError (or ValueError) for a stage config that would fail later, before any work."""
     dynawm.resolve_variant(cfg["algorithm"])            # names the inconsistent key
     hop_mix_weight(cfg["algorithm"], 0)                 # ... and a bad reference-hop mix schedule
+    hop_mix_weight(cfg["algorithm"], 0, "standup_mix")  # ... or reference stand-up's, and its motions' file
+    if cfg["algorithm"]["standup_mix"]:
+        StandupReference(cfg["algorithm"]["standup_ref"], cfg["env"]["init"]["fallen_states"])
     limit = cfg["runner"]["max_wall_min"]
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or limit <= 0):
         raise ConfigError(f"runner.max_wall_min must be a positive number of minutes or null, got {limit!r}")
@@ -521,7 +525,9 @@ class Run:
                 stats.reset_iteration()
                 t0 = time.perf_counter()
                 mix = self.anneal.weight(cfg["algorithm"], it)
-                buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step, mix=mix)
+                standup_mix = hop_mix_weight(cfg["algorithm"], it, "standup_mix")
+                buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step, mix=mix,
+                                                     standup_mix=standup_mix)
                 t1 = time.perf_counter()
                 try:
                     losses = self.trainer.update(buf)
@@ -537,6 +543,8 @@ class Run:
                        "steps_per_s": round(steps / (t2 - t0), 1), **stats.row(env.terrain_level_by_type()), **losses}
                 if cfg["algorithm"]["hop_mix"]:
                     row["hop_mix"] = mix
+                if cfg["algorithm"]["standup_mix"]:
+                    row["standup_mix"] = standup_mix
                 self.anneal.observe(row.get("stairs_climbed"))
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))

@@ -567,6 +567,30 @@ def test_collect_executes_the_mixed_action_and_stores_the_policys_own():
     assert buf.ref_actions is None                       # mixing alone stores no reference
 
 
+def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
+    """algorithm.standup_mix 0.5: robot 0 started lying on its back (its motion's first keyframe, 3.0 in every
+    action, plays at episode step 0) executes 0.5 a + 1.5; every other robot (upright starts) its own a."""
+    import json
+    path = tmp_path / "refs.json"
+    path.write_text(json.dumps({"states": {"back": {"actions": [[3.0] * A], "end_steps": [10],
+                                                    "horizon_steps": 250}}}))
+
+    class LyingEnv(FakeEnv):
+        cfg = {"init": {"fallen_states": ["back"]}}
+        start_state, episode_step, stood_up = np.array([0] + [-1] * 7), np.zeros(8, np.int64), np.zeros(8, bool)
+
+        def step(self, actions):
+            self.executed.append(actions.copy())
+            return super().step(actions)
+    cfg, ag, tr = make(8, "algorithm.standup_mix=0.5", f"algorithm.standup_ref={path}")
+    env = LyingEnv()
+    env.executed = []
+    buf, _ = tr.collect(env, env.reset(), standup_mix=0.5)
+    executed, own = np.stack(env.executed), buf.actions.numpy()
+    assert executed[:, 0] == pytest.approx(0.5 * own[:, 0] + 1.5, abs=1e-6)
+    assert np.array_equal(executed[:, 1:], own[:, 1:])
+
+
 def rollout_with_refs(ag, tr, env):
     """A rollout buffer that stores the reference actions whatever the coefficient (to compare with 0)."""
     buf = D.Rollout(ag, tr.alg["num_steps"], env.num_envs, A, "cpu")

@@ -926,3 +926,41 @@ def test_the_standup_probe_scores_motions_and_refuses_a_bad_state(capsys):
     with pytest.raises(SystemExit) as e:
         standup_probe.main(["--states", "back,sideways"])
     assert e.value.code == 2 and "--states takes front,back,left,right, got 'back,sideways'" in capsys.readouterr().err
+
+
+def test_the_probe_saves_a_reference_standup_that_plays_in_the_policys_units(tmp_path):
+    """standup_probe.py --save writes one motion per state that standup_ref.StandupReference reads: K keyframes of
+    8 actions, increasing end steps, the stand-up test's horizon (5 s at 50 Hz = 250 steps), a rate in [0, 1]."""
+    import json
+    import standup_probe
+    from standup_ref import StandupReference
+    path = str(tmp_path / "refs.json")
+    standup_probe.main(["--states", "back", "--robots", "4", "--iterations", "1", "--keyframes", "2", "--save", path])
+    back = json.load(open(path))["states"]["back"]
+    assert np.array(back["actions"]).shape == (2, 8) and back["horizon_steps"] == 250
+    assert 0 < back["end_steps"][0] < back["end_steps"][1] and 0.0 <= back["upright_rate"] <= 1.0
+    ref = StandupReference(path, ["back"]).actions_for(np.array([0]), np.array([0]), np.array([False]))
+    assert np.allclose(ref, [back["actions"][0]])
+
+
+def test_the_reference_standup_plays_each_states_keyframes_until_upright(tmp_path):
+    """standup_ref.StandupReference by hand: front's keyframes [1]*8 to step 3 and [2]*8 after, back's [-1]*8 to
+    step 5 and [-2]*8 after, both to a horizon of 20 steps; the config's state order (back first) indexes them."""
+    import json
+    from config import ConfigError
+    from standup_ref import StandupReference
+    path = tmp_path / "refs.json"
+    motion = lambda a, b, ends: {"actions": [[a] * 8, [b] * 8], "end_steps": ends, "horizon_steps": 20}  # noqa: E731
+    path.write_text(json.dumps({"states": {"front": motion(1, 2, [3, 10]), "back": motion(-1, -2, [5, 6])}}))
+    ref = StandupReference(str(path), ["back", "front"])
+    start = np.array([-1, 0, 1, 1, 1, 0])           # upright, back, front, front, front, back
+    step = np.array([0, 5, 2, 3, 20, 0])
+    stood_up = np.array([False] * 5 + [True])
+    got = ref.actions_for(start, step, stood_up)[:, 0]
+    # upright start: none; back at 5: its second keyframe; front at 2 and 3: first and second; at the horizon and
+    # once upright: none
+    np.testing.assert_array_equal(got, [np.nan, -2.0, 1.0, 2.0, np.nan, np.nan])
+    with pytest.raises(ConfigError, match="no such file"):
+        StandupReference(str(tmp_path / "missing.json"), ["back"])
+    with pytest.raises(ConfigError, match="has no motion for left"):
+        StandupReference(str(path), ["back", "left"])

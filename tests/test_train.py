@@ -156,6 +156,8 @@ def test_bad_input_fails_in_one_line(tmp_path, capsys):
     assert "--method cts needs --wm off" in one_line_error("--method", "cts", "--wm", "res")
     assert "algorithm.hop_mix_iterations must be [start, end]" in one_line_error(
         "--set", "algorithm.hop_mix=0.5", "--set", "algorithm.hop_mix_iterations=[10,0]")
+    assert "algorithm.standup_ref='nope.json': no such file" in one_line_error(
+        "--set", "algorithm.standup_mix=0.5", "--set", "algorithm.standup_ref=nope.json")
     (tmp_path / "junk.pt").write_text("junk")
     assert "not a DynaWM checkpoint" in one_line_error("--resume", str(tmp_path / "junk.pt"))
     assert "not found" in one_line_error("--resume", str(tmp_path / "missing.pt"))

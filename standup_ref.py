@@ -1,0 +1,53 @@
+"""Not in the paper: a reference stand-up per lying state, played under an action mix (algorithm.standup_mix).
+
+RL from a walking policy did not find how to get up (docs/experiments.md#getting-up): its per-step Gaussian noise,
+filtered by the PD law, never holds the coordinated targets for the second a stand-up needs. standup_probe.py finds,
+per lying state, an open-loop motion of K keyframes (actions in the policy's units, each held to its end step) that
+gets the base upright from many starts; `python standup_probe.py --save standup_refs.json` writes them. During
+training, a robot whose episode started lying (env.start_state) executes (1 - β)·a + β·a_ref while its motion
+plays: from its episode's first step until it has been upright (env.stood_up) or the probe's horizon (the stand-up
+test's 5 s; the last keyframe is held to it, as in the probe). The
+buffer keeps the policy's own a_t (the mix is part of the environment for PPO, as the reference hop's,
+stair_aids.HopAids), and β anneals to 0 (stair_aids.hop_mix_weight with key "standup_mix"), so that the policy takes
+the motion over. The deployed policy never sees a reference.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from config import ConfigError
+
+
+class StandupReference:
+    """The motions of a standup_probe.py --save file, for the lying states `states` (env.init.fallen_states)."""
+
+    def __init__(self, path: str, states: list):
+        if not os.path.isfile(path):
+            raise ConfigError(f"algorithm.standup_ref={path!r}: no such file (python standup_probe.py --save {path})")
+        with open(path) as f:
+            motions = json.load(f)["states"]
+        missing = [s for s in states if s not in motions]
+        if missing:
+            raise ConfigError(f"algorithm.standup_ref={path!r} has no motion for {', '.join(missing)} "
+                              f"(env.init.fallen_states)")
+        # per state index (one --save file: every motion has the same K keyframes): actions (S, K, 8), end steps (S, K)
+        self.actions = np.array([motions[s]["actions"] for s in states], np.float64)
+        self.end_steps = np.array([motions[s]["end_steps"] for s in states], np.int64)
+        self.k = self.end_steps.shape[1]
+        self.horizon = np.array([motions[s]["horizon_steps"] for s in states], np.int64)
+
+    def actions_for(self, start_state: np.ndarray, episode_step: np.ndarray, stood_up: np.ndarray) -> np.ndarray:
+        """(N, 8) reference actions of robots whose episode started in fallen state `start_state` (-1: upright)
+        at `episode_step` (policy steps since the reset), NaN where none plays: upright starts, robots that have been
+        upright this episode, and from the horizon on."""
+        lying = start_state >= 0
+        s = np.where(lying, start_state, 0)
+        ends = self.end_steps[s]                                               # (N, K)
+        frame = np.minimum((episode_step[:, None] >= ends).sum(1), self.k - 1)   # the keyframe playing
+        on = lying & ~stood_up & (episode_step < self.horizon[s])
+        out = self.actions[s, frame]
+        out[~on] = np.nan
+        return out
