@@ -58,6 +58,7 @@ BOUNDS = {
                                          "standup_mix")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
+                                           "standup_bc_coef",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
                                            "lr_hop_bc")},
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
@@ -219,6 +220,7 @@ LEGACY_VALUES = {
     "algorithm.standup_mix": 0.0,             # no reference stand-up
     "algorithm.standup_mix_iterations": CURRENT,   # unused when standup_mix is 0
     "algorithm.standup_ref": CURRENT,
+    "algorithm.standup_bc_coef": 0.0,         # no stand-up imitation
 }
 
 

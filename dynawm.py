@@ -275,6 +275,7 @@ class Rollout:
         self.last_values = z(N)
         self.log_std = z(num_actions)                # std is state independent and fixed during collection
         self.ref_actions = None                      # not in the paper: (T, N, A) reference actions of HopAids
+        self.standup_refs = None                     # not in the paper: (T, N, A) the reference stand-up's
         self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
 
     def group(self, robots: torch.Tensor, adv: torch.Tensor, returns: torch.Tensor) -> "Group":
@@ -283,7 +284,8 @@ class Rollout:
         return Group(obs=rows(self.obs), hist=rows(self.hist), priv=rows(self.priv), next_priv=rows(self.next_priv),
                      wm_valid=None if self.wm_valid is None else rows(self.wm_valid) > 0,
                      actions=rows(self.actions), mean=rows(self.mean), log_prob=rows(self.log_prob),
-                     adv=rows(adv), returns=rows(returns), ref_actions=rows(self.ref_actions))
+                     adv=rows(adv), returns=rows(returns), ref_actions=rows(self.ref_actions),
+                     standup_refs=rows(self.standup_refs))
 
 
 @dataclass(eq=False)
@@ -304,6 +306,7 @@ class Group:
     z_t: Optional[torch.Tensor] = None         # D^s: zᵗ, the target of L_mse, detached
     a_t: Optional[torch.Tensor] = None         # D^s: the actor's means on zᵗ, detached (L_act, logged; not in the paper)
     ref_actions: Optional[torch.Tensor] = None     # not in the paper: HopAids' reference actions
+    standup_refs: Optional[torch.Tensor] = None    # not in the paper: the reference stand-up's (standup_ref.py)
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -343,7 +346,7 @@ class LossLog(defaultdict):
 class DynaWM:
     """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std; robust: its history
     encoder, θ, std), 'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ), and, not in the paper,
-    'hop_bc' (HopAids' imitation step, when algorithm.hop_bc_coef > 0)."""
+    'hop_bc' (HopAids' imitation step, when algorithm.hop_bc_coef or standup_bc_coef > 0)."""
 
     def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
         self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)

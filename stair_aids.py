@@ -349,8 +349,9 @@ class HopAids:
 
     def __init__(self, agent: Agent, alg: dict, step):
         self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
-        self.imitates = bool(alg["hop_bc_coef"])
-        self.standup = None                                      # (fallen states, StandupReference), when mixed
+        self.imitates_standup = bool(alg["standup_bc_coef"])
+        self.imitates = bool(alg["hop_bc_coef"]) or self.imitates_standup
+        self.standup = None                                      # (fallen states, StandupReference), when played
 
     def imitation_params(self, ppo_params: list) -> list:
         """The imitation step's networks: the PPO step's, or with hop_bc_actor_only the actor θ and std alone, so
@@ -361,11 +362,12 @@ class HopAids:
                 standup_mix: float = 0.0) -> torch.Tensor:
         """The action the robots execute at step t: `action`, mixed with the reference hop where it is defined when
         mix > 0, and with the reference stand-up where it plays when standup_mix > 0 (standup_ref.py); stores the
-        reference hop of the state the action is taken in when buf.ref_actions is kept (the imitation step keeps
-        it)."""
+        references of the state the action is taken in (buf.ref_actions, buf.standup_refs) for the imitation step."""
         import torch
         if self.imitates and buf.ref_actions is None:
             buf.ref_actions = torch.full(buf.actions.shape, float("nan"), device=action.device)
+        if self.imitates_standup and buf.standup_refs is None:
+            buf.standup_refs = torch.full(buf.actions.shape, float("nan"), device=action.device)
         executed = action
         if buf.ref_actions is not None or mix:
             ref = torch.as_tensor(env.hop_ref_actions(), device=action.device).float()
@@ -373,10 +375,13 @@ class HopAids:
                 buf.ref_actions[t] = ref
             if mix:
                 executed = torch.where(torch.isnan(ref), action, (1 - mix) * action + mix * ref)
-        if standup_mix:
+        if buf.standup_refs is not None or standup_mix:
             ref = torch.as_tensor(self._standup(env).actions_for(env.start_state, env.episode_step, env.stood_up),
                                   device=action.device).float()
-            executed = torch.where(torch.isnan(ref), executed, (1 - standup_mix) * executed + standup_mix * ref)
+            if buf.standup_refs is not None:
+                buf.standup_refs[t] = ref
+            if standup_mix:
+                executed = torch.where(torch.isnan(ref), executed, (1 - standup_mix) * executed + standup_mix * ref)
         return executed
 
     def _standup(self, env) -> StandupReference:
@@ -396,10 +401,16 @@ class HopAids:
             return {}
         ag, alg, out = self.agent, self.alg, {}
         mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
-        L_hop_bc = hop_bc_loss(mean, mb_t.ref_actions)
-        L_imitate = L_hop_bc
-        if alg["hop_bc_anchor"]:
-            out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
-            L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
-        self.step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
-        return {"loss_hop_bc": L_hop_bc.item(), **{tag: L.item() for tag, L in out.items()}}
+        L_imitate = 0.0
+        if alg["hop_bc_coef"]:
+            out["loss_hop_bc"] = hop_bc_loss(mean, mb_t.ref_actions)
+            L_imitate = out["loss_hop_bc"]
+            if alg["hop_bc_anchor"]:
+                out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
+                L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
+            L_imitate = alg["hop_bc_coef"] * L_imitate
+        if self.imitates_standup:
+            out["loss_standup_bc"] = hop_bc_loss(mean, mb_t.standup_refs)
+            L_imitate = L_imitate + alg["standup_bc_coef"] * out["loss_standup_bc"]
+        self.step("hop_bc", "loss_imitate", L_imitate)
+        return {tag: L.item() for tag, L in out.items()}

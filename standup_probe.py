@@ -12,7 +12,8 @@ open-loop motion cannot then balance: this shows that getting up is possible, no
 
 At the end, the search's mean and its last iteration's best motions are each replayed from `--robots` fresh lying
 starts (new pose offsets and joint draws); the one upright at some step most often is the state's motion, printed
-with that rate. `--save` writes them as the reference stand-up (standup_ref.py reads it).
+with that rate. A side (left, right) takes the other side's motion mirrored where that is upright more often.
+`--save` writes them as the reference stand-up (standup_ref.py reads it).
 """
 import argparse
 import json
@@ -27,6 +28,8 @@ from report import PROTOCOL
 from robot import JOINT_NAMES, WHEEL
 
 CANDIDATES = 8              # the last iteration's best motions replayed beside the mean
+MIRROR = [4, 5, 6, 7, 0, 1, 2, 3]   # action order with the legs swapped (JOINT_NAMES: L then R)
+SIDES = {"left": "right", "right": "left"}
 
 
 class _Scene:
@@ -55,8 +58,11 @@ class _Scene:
 
     def play(self, x: np.ndarray):
         """Play the motions `x` (n rows) from fresh lying starts: (score, upright at some step) per robot."""
-        act, ends = self.decode(x)
-        e, n = self.e, len(x)
+        return self.play_actions(*self.decode(x))
+
+    def play_actions(self, act: np.ndarray, ends: np.ndarray):
+        """play, of motions given as actions (n, K, 8) and keyframe end steps (n, K)."""
+        e, n = self.e, len(act)
         e.reset()
         score, ever = np.full(n, -9.0), np.zeros(n, bool)
         for t in range(self.steps):
@@ -66,6 +72,14 @@ class _Scene:
             score = np.maximum(score, np.minimum(h / e.nominal_height, 1) - g)
             ever |= e.is_upright()
         return score, ever
+
+
+def mirrored_rate(state: str, act: np.ndarray, ends: np.ndarray, n: int) -> float:
+    """Upright rate from `n` fresh starts in `state` of the motion (act (K, 8), ends (K,)) mirrored left to right:
+    the legs' actions swapped (both legs share sign conventions, robot.xml is symmetric)."""
+    s = _Scene(state, n, len(ends))
+    mirror = act[:, MIRROR].astype(np.float32)
+    return float(s.play_actions(np.repeat(mirror[None], n, 0), np.repeat(ends[None], n, 0))[1].mean())
 
 
 def search(state: str, n: int, iterations: int, k: int, seed: int = 0) -> list:
@@ -113,8 +127,17 @@ def main(argv=None) -> None:
             print(f"{state} iteration {it}: best score {best:.2f}, upright at some step {upright} of {a.robots}",
                   flush=True)
         print(f"{state} motion: upright at some step from {100 * rate:.1f} % of {a.robots} fresh starts", flush=True)
-        refs[state] = {"actions": np.round(act.astype(float), 4).tolist(), "end_steps": ends.tolist(),
-                       "upright_rate": rate, "horizon_steps": horizon}
+        refs[state] = {"actions": act.astype(float), "end_steps": ends, "upright_rate": rate, "horizon_steps": horizon,
+                       "from": state}
+    for state, other in SIDES.items():      # a side's search may stall where its mirror image's found a way up
+        if state in refs and other in refs and refs[other]["from"] == other:
+            rate = mirrored_rate(state, refs[other]["actions"], refs[other]["end_steps"], a.robots)
+            print(f"{state}: {other}'s motion mirrored is upright at some step from {100 * rate:.1f} %", flush=True)
+            if rate > refs[state]["upright_rate"]:
+                refs[state] = {**refs[other], "actions": refs[other]["actions"][:, MIRROR], "upright_rate": rate,
+                               "from": f"{other}, mirrored"}
+    for r in refs.values():
+        r["actions"], r["end_steps"] = np.round(r["actions"], 4).tolist(), r["end_steps"].tolist()
     if a.save:
         with open(a.save, "w") as f:
             json.dump({"command": " ".join(["python standup_probe.py", *(sys.argv[1:] if argv is None else argv)]),

@@ -138,7 +138,7 @@ def check_stage_config(cfg: dict) -> None:
     dynawm.resolve_variant(cfg["algorithm"])            # names the inconsistent key
     hop_mix_weight(cfg["algorithm"], 0)                 # ... and a bad reference-hop mix schedule
     hop_mix_weight(cfg["algorithm"], 0, "standup_mix")  # ... or reference stand-up's, and its motions' file
-    if cfg["algorithm"]["standup_mix"]:
+    if cfg["algorithm"]["standup_mix"] or cfg["algorithm"]["standup_bc_coef"]:
         StandupReference(cfg["algorithm"]["standup_ref"], cfg["env"]["init"]["fallen_states"])
     limit = cfg["runner"]["max_wall_min"]
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or limit <= 0):

@@ -589,6 +589,28 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
     executed, own = np.stack(env.executed), buf.actions.numpy()
     assert executed[:, 0] == pytest.approx(0.5 * own[:, 0] + 1.5, abs=1e-6)
     assert np.array_equal(executed[:, 1:], own[:, 1:])
+    assert buf.standup_refs is None                      # mixing alone stores no reference
+    # algorithm.standup_bc_coef: the imitation step pulls a lying teacher's (robot 3) mean toward the reference 3.0,
+    # which the same update without it (coefficient 0, same seed and rollout) does not
+    LyingEnv.start_state = np.array([-1, -1, -1, 0, -1, -1, -1, -1])
+    moved = {}
+    for coef in (100.0, 0.0):
+        cfg, ag, tr = make(8, f"algorithm.standup_bc_coef={coef}", f"algorithm.standup_ref={path}",
+                           "algorithm.lr_hop_bc=0.01")
+        env = LyingEnv()
+        env.executed = []
+        buf, _ = tr.collect(env, env.reset())
+        assert (buf.standup_refs is not None) == (coef > 0)
+        if coef:
+            assert (buf.standup_refs[:, 3] == 3.0).all() and torch.isnan(buf.standup_refs[:, [0, 1, 2, 4]]).all()
+        with torch.no_grad():
+            before = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])
+        logs = tr.update(buf)
+        with torch.no_grad():
+            after = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])
+        assert ("loss_standup_bc" in logs) == (coef > 0) and "loss_hop_bc" not in logs
+        moved[coef] = (after - before).mean().item()
+    assert moved[100.0] > 0.05 and moved[100.0] > moved[0.0] + 0.05
 
 
 def rollout_with_refs(ag, tr, env):
