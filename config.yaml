@@ -196,7 +196,8 @@ algorithm:
   standup_ref: standup_refs.json   # the motions, one per lying state (python standup_probe.py --save FILE)
   standup_bc_coef: 0.0        # not in the paper (0 = off): weight of L_standup_bc, the mean squared gap between the
                               # actor's mean and the playing reference stand-up on the teachers' rows, in the
-                              # imitation step of hop_bc_coef (same optimizer and rate lr_hop_bc)
+                              # imitation step of hop_bc_coef (same optimizer and rate lr_hop_bc; hop_bc_anchor
+                              # there holds what neither reference sets, weighted by the sum of both coefficients)
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]

@@ -396,21 +396,25 @@ class HopAids:
         schedule of the PPO step does not brake it; with hop_bc_anchor, every other entry is held at the rollout's
         mean (pre-update). Teacher rows only: the teacher sees the riser in its height scan; a student's zˢ does not
         show the distance to it, and imitating there pulled the actor into the crouch everywhere (every robot fell
-        in 0.4 s). Idle (hop_bc_coef = 0, or no teacher rows): nothing."""
+        in 0.4 s). With standup_bc_coef, the same step imitates the playing reference stand-up too (a lying teacher
+        senses its pose; the anchor then holds what neither reference sets). Idle (both coefficients 0, or no teacher
+        rows): nothing."""
+        import torch
         if not self.imitates or not len(mb_t):
             return {}
         ag, alg, out = self.agent, self.alg, {}
         mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
-        L_imitate = 0.0
+        L_imitate, imitated = 0.0, mb_t.ref_actions
         if alg["hop_bc_coef"]:
             out["loss_hop_bc"] = hop_bc_loss(mean, mb_t.ref_actions)
-            L_imitate = out["loss_hop_bc"]
-            if alg["hop_bc_anchor"]:
-                out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
-                L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
-            L_imitate = alg["hop_bc_coef"] * L_imitate
+            L_imitate = alg["hop_bc_coef"] * out["loss_hop_bc"]
         if self.imitates_standup:
             out["loss_standup_bc"] = hop_bc_loss(mean, mb_t.standup_refs)
             L_imitate = L_imitate + alg["standup_bc_coef"] * out["loss_standup_bc"]
+            imitated = torch.where(torch.isnan(imitated), mb_t.standup_refs, imitated)
+        if alg["hop_bc_anchor"]:            # every entry that no imitated reference sets
+            out["loss_hop_anchor"] = hop_anchor_loss(mean, imitated, mb_t.mean)
+            L_imitate = L_imitate + (alg["hop_bc_coef"] + alg["standup_bc_coef"]) * alg["hop_bc_anchor"] \
+                * out["loss_hop_anchor"]
         self.step("hop_bc", "loss_imitate", L_imitate)
         return {tag: L.item() for tag, L in out.items()}
