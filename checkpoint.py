@@ -81,7 +81,8 @@ def make_checkpoint(cfg: dict, agent: Agent, iteration: int, obs_layout, privile
 
 def slim_checkpoint(ckpt: dict) -> dict:
     """A copy for shipping: networks, normalizers, config and layouts, without optimizer, RNG, env and anneal state."""
-    return {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng", "env_state", "hop_mix_anneal")}
+    return {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng", "env_state", "hop_mix_anneal",
+                                                       "standup_mix_anneal")}
 
 
 def save_checkpoint(path: str, ckpt: dict) -> None:

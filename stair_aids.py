@@ -304,30 +304,34 @@ class HopMixAnneal:
     and the anneal goes on one iteration later), so that the policy takes the hop over at the pace it can
     (docs/experiments.md#stairs-schedule: a linear anneal lost the hop). The running climb is an EMA of
     metrics.csv's stairs_climbed (the fraction of its flight a lane robot passed, per ended episode). Its state
-    (state_dict) goes into the checkpoint, so that a resumed run gates as an uninterrupted one.
+    (state_dict) goes into the checkpoint, so that a resumed run gates as an uninterrupted one. key="standup_mix":
+    the reference stand-up's β (algorithm.standup_mix, _iterations, _gate), gated on metrics.csv's fallen_stood_up.
     """
 
     EMA = 0.05                          # weight of one iteration's stairs_climbed: a mean over about 20 iterations
 
-    def __init__(self):
+    def __init__(self, key: str = "hop_mix"):
+        self.key = key
         self.held = 0                   # iterations the gate held β_mix
         self.ema = None                 # running stairs_climbed (None before any lane episode ended)
         self.best = None                # its best since the anneal began
 
     def weight(self, alg: dict, iteration: int) -> float:
         """β_mix for `iteration`; call once per iteration, in order (gated, it may hold the anneal)."""
-        gate, start = alg["hop_mix_gate"], alg["hop_mix_iterations"][0]      # gate in [0, 1]: config.BOUNDS
+        k = self.key
+        gate, start = alg[f"{k}_gate"], alg[f"{k}_iterations"][0]      # gate in [0, 1]: config.BOUNDS
         if gate and iteration > start and self.ema is not None:
             self.best = self.ema if self.best is None else max(self.best, self.ema)
             if self.ema < gate * self.best:
                 self.held += 1
-        return hop_mix_weight(alg, iteration - self.held)
+        return hop_mix_weight(alg, iteration - self.held, k)
 
-    def observe(self, stairs_climbed) -> None:
-        """Take an iteration's stairs_climbed ('' or None when no lane episode ended: no change)."""
-        if stairs_climbed in ("", None):
+    def observe(self, value) -> None:
+        """Take an iteration's stairs_climbed (standup_mix: fallen_stood_up); '' or None when no such episode
+        ended: no change."""
+        if value in ("", None):
             return
-        x = float(stairs_climbed)
+        x = float(value)
         self.ema = x if self.ema is None else (1 - self.EMA) * self.ema + self.EMA * x
 
     def state_dict(self) -> dict:

@@ -409,6 +409,7 @@ class Run:
         self.stats = EpisodeStats(env.num_envs, self.trainer.is_student.cpu().numpy())
         self.start, self.wall_offset, self.t_start = 0, 0.0, time.time()
         self.anneal = HopMixAnneal()                    # β_mix's gated anneal (stair aids; idle in the paper)
+        self.standup_anneal = HopMixAnneal("standup_mix")   # the reference stand-up's (idle in the paper)
         if ckpt is not None:
             checkpoint.check_layouts(ckpt, env)
             if args.new_student and not self.agent.has_student_group:
@@ -424,6 +425,8 @@ class Run:
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes
             if "hop_mix_anneal" in ckpt:                # older checkpoints annealed linearly: nothing held
                 self.anneal.load_state_dict(ckpt["hop_mix_anneal"])
+            if "standup_mix_anneal" in ckpt:
+                self.standup_anneal.load_state_dict(ckpt["standup_mix_anneal"])
             if args.new_env:
                 self.obs = env.reset()
             else:
@@ -457,7 +460,8 @@ class Run:
                                         rng=rng_state(),
                                         env_state={"env": self.env.state_dict(), "episode_return": self.stats.ret})
         ck.update(wall_s=self.wall_s(), base_config=self.base, overrides=self.overrides,
-                  stage=self.stages[self.k]["name"], hop_mix_anneal=self.anneal.state_dict())
+                  stage=self.stages[self.k]["name"], hop_mix_anneal=self.anneal.state_dict(),
+                  standup_mix_anneal=self.standup_anneal.state_dict())
         last = os.path.join(self.ckpt_dir, "last.pt")
         checkpoint.save_checkpoint(last, ck)
         if periodic:
@@ -525,7 +529,7 @@ class Run:
                 stats.reset_iteration()
                 t0 = time.perf_counter()
                 mix = self.anneal.weight(cfg["algorithm"], it)
-                standup_mix = hop_mix_weight(cfg["algorithm"], it, "standup_mix")
+                standup_mix = self.standup_anneal.weight(cfg["algorithm"], it)
                 buf, self.obs = self.trainer.collect(env, self.obs, buf, on_step=stats.on_step, mix=mix,
                                                      standup_mix=standup_mix)
                 t1 = time.perf_counter()
@@ -546,6 +550,7 @@ class Run:
                 if cfg["algorithm"]["standup_mix"]:
                     row["standup_mix"] = standup_mix
                 self.anneal.observe(row.get("stairs_climbed"))
+                self.standup_anneal.observe(row.get("fallen_stood_up"))
                 if run["pc_corr_interval"] and it % run["pc_corr_interval"] == 0:
                     row.update(pc_correlation_hook(self.agent, buf, run["pc_corr_samples"]))
                 if run["check_interval"] and it % run["check_interval"] == 0:

@@ -541,6 +541,13 @@ def test_gated_hop_mix_anneal_by_hand(monkeypatch):
         again.append(b.weight(alg, it))
         b.observe(climb)
     assert again == pytest.approx(got[4:])
+    # the reference stand-up's anneal reads its own keys (its signal is fallen_stood_up): the same sequence
+    s, alg_s, got_s = SA.HopMixAnneal("standup_mix"), {"standup_mix": 1.0, "standup_mix_iterations": [2, 6],
+                                                        "standup_mix_gate": 0.9}, []
+    for it, stood in zip(range(1, 8), (0.5, 0.6, 0.5, 0.55, 0.7, 0.1, "")):
+        got_s.append(s.weight(alg_s, it))
+        s.observe(stood)
+    assert got_s == pytest.approx(got)
 
     monkeypatch.setattr(SA.HopMixAnneal, "EMA", 0.05)
     c = SA.HopMixAnneal()
