@@ -194,7 +194,8 @@ algorithm:
                               # (standup_ref.py; docs/choices.md#reference-standup)
   standup_mix_iterations: [0, 0]   # absolute iterations: β = standup_mix up to the first, linearly 0 at the second
   standup_mix_gate: 0.0       # not in the paper (0 = no gate): as hop_mix_gate, on the running fallen_stood_up
-  standup_ref: standup_refs.json   # the motions, one per lying state (python standup_probe.py --save FILE)
+  standup_ref: standup_refs.json   # the motions, one per lying state (python standup_probe.py --save FILE); relative
+                              # to this folder
   standup_bc_coef: 0.0        # not in the paper (0 = off): weight of L_standup_bc, the mean squared gap between the
                               # actor's mean and the playing reference stand-up on the teachers' rows, in the
                               # imitation step of hop_bc_coef (same optimizer and rate lr_hop_bc; hop_bc_anchor

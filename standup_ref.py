@@ -25,9 +25,10 @@ class StandupReference:
     """The motions of a standup_probe.py --save file, for the lying states `states` (env.init.fallen_states)."""
 
     def __init__(self, path: str, states: list):
-        if not os.path.isfile(path):
+        full = os.path.join(os.path.dirname(os.path.abspath(__file__)), path)    # relative: to this folder
+        if not os.path.isfile(full):
             raise ConfigError(f"algorithm.standup_ref={path!r}: no such file (python standup_probe.py --save {path})")
-        with open(path) as f:
+        with open(full) as f:
             motions = json.load(f)["states"]
         missing = [s for s in states if s not in motions]
         if missing:
