@@ -55,7 +55,7 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
     (1, None, True, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate",
-                                         "standup_mix", "standup_mix_gate")},
+                                         "standup_mix", "standup_mix_gate", "standup_bc_tilt")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
                                            "standup_bc_coef",
@@ -222,6 +222,7 @@ LEGACY_VALUES = {
     "algorithm.standup_ref": CURRENT,
     "algorithm.standup_bc_coef": 0.0,         # no stand-up imitation
     "algorithm.standup_mix_gate": 0.0,
+    "algorithm.standup_bc_tilt": 0.0,
 }
 
 

@@ -200,6 +200,8 @@ algorithm:
                               # actor's mean and the playing reference stand-up on the teachers' rows, in the
                               # imitation step of hop_bc_coef (same optimizer and rate lr_hop_bc; hop_bc_anchor
                               # there holds what neither reference sets, weighted by the sum of both coefficients)
+  standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;
+                              # the motions' last keyframes are poses passed through, not held: docs/choices.md)
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]

@@ -382,8 +382,10 @@ class HopAids:
         if buf.standup_refs is not None or standup_mix:
             ref = torch.as_tensor(self._standup(env).actions_for(env.start_state, env.episode_step, env.stood_up),
                                   device=action.device).float()
-            if buf.standup_refs is not None:
-                buf.standup_refs[t] = ref
+            if buf.standup_refs is not None:     # imitated only while clearly lying (algorithm.standup_bc_tilt)
+                lying = torch.as_tensor(np.linalg.norm(env.projected_gravity[:, :2], axis=1)
+                                        > self.alg["standup_bc_tilt"], device=action.device)
+                buf.standup_refs[t] = torch.where(lying[:, None], ref, torch.full_like(ref, float("nan")))
             if standup_mix:
                 executed = torch.where(torch.isnan(ref), executed, (1 - standup_mix) * executed + standup_mix * ref)
         return executed

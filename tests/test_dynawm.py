@@ -585,6 +585,7 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
     class LyingEnv(FakeEnv):
         cfg = {"init": {"fallen_states": ["back"]}}
         start_state, episode_step, stood_up = np.array([0] + [-1] * 7), np.zeros(8, np.int64), np.zeros(8, bool)
+        projected_gravity = np.tile([1.0, 0.0, 0.0], (8, 1))            # every robot on its side
 
         def step(self, actions):
             self.executed.append(actions.copy())
@@ -603,7 +604,7 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
     moved = {}
     for coef in (100.0, 0.0):
         cfg, ag, tr = make(8, f"algorithm.standup_bc_coef={coef}", f"algorithm.standup_ref={path}",
-                           "algorithm.lr_hop_bc=0.01")
+                           "algorithm.lr_hop_bc=0.01", "algorithm.standup_bc_tilt=0.7")
         env = LyingEnv()
         env.executed = []
         buf, _ = tr.collect(env, env.reset())
@@ -618,6 +619,14 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
         assert ("loss_standup_bc" in logs) == (coef > 0) and "loss_hop_bc" not in logs
         moved[coef] = (after - before).mean().item()
     assert moved[100.0] > 0.05 and moved[100.0] > moved[0.0] + 0.05
+    # algorithm.standup_bc_tilt: a robot tilted less than it (0.5 < 0.7) is not imitated
+    LyingEnv.projected_gravity = np.tile([0.5, 0.0, 0.87], (8, 1))
+    cfg, ag, tr = make(8, "algorithm.standup_bc_coef=1.0", f"algorithm.standup_ref={path}",
+                       "algorithm.standup_bc_tilt=0.7")
+    env = LyingEnv()
+    env.executed = []
+    buf, _ = tr.collect(env, env.reset())
+    assert torch.isnan(buf.standup_refs).all()
 
 
 def rollout_with_refs(ag, tr, env):
