@@ -197,9 +197,8 @@ algorithm:
   standup_ref: standup_refs.json   # the motions, one per lying state (python standup_probe.py --save FILE); relative
                               # to this folder
   standup_bc_coef: 0.0        # not in the paper (0 = off): weight of L_standup_bc, the mean squared gap between the
-                              # actor's mean and the playing reference stand-up on the teachers' rows, in the
-                              # imitation step of hop_bc_coef (same optimizer and rate lr_hop_bc; hop_bc_anchor
-                              # there holds what neither reference sets, weighted by the sum of both coefficients)
+                              # actor's mean and the playing reference stand-up on the teachers' rows, a term of the
+                              # PPO step's loss (stair_aids.HopAids.standup_term)
   standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;
                               # the motions' last keyframes are poses passed through, not held: docs/choices.md)
 

@@ -346,7 +346,7 @@ class LossLog(defaultdict):
 class DynaWM:
     """Algorithm 1: collection and update for one Agent. Optimizers: 'ppo' (α_ppo: θᵗ, θ, std; robust: its history
     encoder, θ, std), 'value' (α_ppo: φ), 'wm' (α_wm: θᵗ, ω), 'student' (β: θˢ, ξ), and, not in the paper,
-    'hop_bc' (HopAids' imitation step, when algorithm.hop_bc_coef or standup_bc_coef > 0)."""
+    'hop_bc' (HopAids' imitation step, when algorithm.hop_bc_coef > 0)."""
 
     def __init__(self, agent: Agent, cfg: dict, num_envs: int, device):
         self.agent, self.alg, self.device = agent, cfg["algorithm"], torch.device(device)
@@ -516,8 +516,9 @@ class DynaWM:
         entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
         kl = gaussian_kl(both(mb_t, mb_s, "mean"), old_log_std, mb_mean, log_std)
         self._adapt_lr(kl)
-        self._step("ppo", "loss_ppo", sum(L_ppo.values()) - alg["entropy_coef"] * entropy)
-        return {**{tag: L.item() for tag, L in L_ppo.items()}, "entropy": entropy.item(), "approx_kl": kl}
+        L_standup, extra = self.aids.standup_term(mb_mean[:len(mb_t)], mb_t)    # not in the paper; idle: 0
+        self._step("ppo", "loss_ppo", sum(L_ppo.values()) - alg["entropy_coef"] * entropy + L_standup)
+        return {**{tag: L.item() for tag, L in L_ppo.items()}, "entropy": entropy.item(), "approx_kl": kl, **extra}
 
     def value_step(self, mb_t: Group, mb_s: Group) -> dict:
         """Line 12: φ ← φ − α_ppo ∇L^value (eq. 3), on both groups (docs/choices.md)."""

@@ -353,8 +353,8 @@ class HopAids:
 
     def __init__(self, agent: Agent, alg: dict, step):
         self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
+        self.imitates = bool(alg["hop_bc_coef"])
         self.imitates_standup = bool(alg["standup_bc_coef"])
-        self.imitates = bool(alg["hop_bc_coef"]) or self.imitates_standup
         self.standup = None                                      # (fallen states, StandupReference), when played
 
     def imitation_params(self, ppo_params: list) -> list:
@@ -402,25 +402,26 @@ class HopAids:
         schedule of the PPO step does not brake it; with hop_bc_anchor, every other entry is held at the rollout's
         mean (pre-update). Teacher rows only: the teacher sees the riser in its height scan; a student's zˢ does not
         show the distance to it, and imitating there pulled the actor into the crouch everywhere (every robot fell
-        in 0.4 s). With standup_bc_coef, the same step imitates the playing reference stand-up too (a lying teacher
-        senses its pose; the anchor then holds what neither reference sets). Idle (both coefficients 0, or no teacher
-        rows): nothing."""
-        import torch
+        in 0.4 s). Idle (hop_bc_coef = 0, or no teacher rows): nothing."""
         if not self.imitates or not len(mb_t):
             return {}
         ag, alg, out = self.agent, self.alg, {}
         mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
-        L_imitate, imitated = 0.0, mb_t.ref_actions
-        if alg["hop_bc_coef"]:
-            out["loss_hop_bc"] = hop_bc_loss(mean, mb_t.ref_actions)
-            L_imitate = alg["hop_bc_coef"] * out["loss_hop_bc"]
-        if self.imitates_standup:
-            out["loss_standup_bc"] = hop_bc_loss(mean, mb_t.standup_refs)
-            L_imitate = L_imitate + alg["standup_bc_coef"] * out["loss_standup_bc"]
-            imitated = torch.where(torch.isnan(imitated), mb_t.standup_refs, imitated)
-        if alg["hop_bc_anchor"]:            # every entry that no imitated reference sets
-            out["loss_hop_anchor"] = hop_anchor_loss(mean, imitated, mb_t.mean)
-            L_imitate = L_imitate + (alg["hop_bc_coef"] + alg["standup_bc_coef"]) * alg["hop_bc_anchor"] \
-                * out["loss_hop_anchor"]
-        self.step("hop_bc", "loss_imitate", L_imitate)
-        return {tag: L.item() for tag, L in out.items()}
+        L_hop_bc = hop_bc_loss(mean, mb_t.ref_actions)
+        L_imitate = L_hop_bc
+        if alg["hop_bc_anchor"]:
+            out["loss_hop_anchor"] = hop_anchor_loss(mean, mb_t.ref_actions, mb_t.mean)
+            L_imitate = L_imitate + alg["hop_bc_anchor"] * out["loss_hop_anchor"]
+        self.step("hop_bc", "loss_hop_bc", alg["hop_bc_coef"] * L_imitate)
+        return {"loss_hop_bc": L_hop_bc.item(), **{tag: L.item() for tag, L in out.items()}}
+
+    def standup_term(self, mean_t: torch.Tensor, mb_t: Group) -> tuple:
+        """The reference stand-up's imitation as a term of the PPO step's loss (algorithm.standup_bc_coef): (weighted
+        term, logs) on the teachers' rows `mean_t` (the actor's means) where mb_t.standup_refs is defined; (0, {})
+        when off. In the PPO step, not a step of its own: Adam moves every weight by about its rate whatever the
+        gradient's size, and an own step moved the upright actions enough that every robot fell
+        (docs/experiments.md#reference-standup); inside the PPO step, the KL schedule brakes it too."""
+        if not self.imitates_standup or not len(mb_t):
+            return 0.0, {}
+        L = hop_bc_loss(mean_t, mb_t.standup_refs)
+        return self.alg["standup_bc_coef"] * L, {"loss_standup_bc": L.item()}

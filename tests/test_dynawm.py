@@ -598,13 +598,13 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
     assert executed[:, 0] == pytest.approx(0.5 * own[:, 0] + 1.5, abs=1e-6)
     assert np.array_equal(executed[:, 1:], own[:, 1:])
     assert buf.standup_refs is None                      # mixing alone stores no reference
-    # algorithm.standup_bc_coef: the imitation step pulls a lying teacher's (robot 3) mean toward the reference 3.0,
-    # which the same update without it (coefficient 0, same seed and rollout) does not
+    # algorithm.standup_bc_coef: its term in the PPO step pulls a lying teacher's (robot 3) mean toward the reference
+    # 3.0, which the same update without it (coefficient 0, same seed and rollout) does not
     LyingEnv.start_state = np.array([-1, -1, -1, 0, -1, -1, -1, -1])
     moved = {}
     for coef in (100.0, 0.0):
         cfg, ag, tr = make(8, f"algorithm.standup_bc_coef={coef}", f"algorithm.standup_ref={path}",
-                           "algorithm.lr_hop_bc=0.01", "algorithm.standup_bc_tilt=0.7")
+                           "algorithm.desired_kl=null", "algorithm.lr_ppo=0.01", "algorithm.standup_bc_tilt=0.7")
         env = LyingEnv()
         env.executed = []
         buf, _ = tr.collect(env, env.reset())
@@ -618,7 +618,7 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
             after = ag.actor(ag.teacher_encoder(buf.priv[:, 3]), buf.obs[:, 3])
         assert ("loss_standup_bc" in logs) == (coef > 0) and "loss_hop_bc" not in logs
         moved[coef] = (after - before).mean().item()
-    assert moved[100.0] > 0.05 and moved[100.0] > moved[0.0] + 0.05
+    assert moved[100.0] > moved[0.0] + 0.05
     # algorithm.standup_bc_tilt: a robot tilted less than it (0.5 < 0.7) is not imitated
     LyingEnv.projected_gravity = np.tile([0.5, 0.0, 0.87], (8, 1))
     cfg, ag, tr = make(8, "algorithm.standup_bc_coef=1.0", f"algorithm.standup_ref={path}",
