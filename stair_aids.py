@@ -343,7 +343,7 @@ class HopMixAnneal:
 
 class HopAids:
     """Not in the paper: the action mix and the imitation step toward env.hop_ref_actions; the reference
-    stand-up's action mix (standup_ref.py).
+    stand-up's action mix and imitation term (standup_ref.py, standup_term in DynaWM's PPO step).
 
     execute (in collect): where the reference hop is defined, the robots execute (1 - mix)·a + mix·a_ref, a part of
     the environment for PPO: the buffer keeps the policy's own a_t. imitation_step (in update, hop_bc_coef > 0):

@@ -6,10 +6,10 @@ per lying state, an open-loop motion of K keyframes (actions in the policy's uni
 gets the base upright from many starts; `python standup_probe.py --save standup_refs.json` writes them. During
 training, a robot whose episode started lying (env.start_state) executes (1 - β)·a + β·a_ref while its motion
 plays: from its episode's first step until it has been upright (env.stood_up) or the probe's horizon (the stand-up
-test's 5 s; the last keyframe is held to it, as in the probe). The
-buffer keeps the policy's own a_t (the mix is part of the environment for PPO, as the reference hop's,
-stair_aids.HopAids), and β anneals to 0 (stair_aids.hop_mix_weight with key "standup_mix"), so that the policy takes
-the motion over. The deployed policy never sees a reference.
+test's 5 s; the last keyframe is held to it, as in the probe). The buffer keeps the policy's own a_t (the mix is part
+of the environment for PPO, as the reference hop's, stair_aids.HopAids), and β anneals to 0 (stair_aids.HopMixAnneal
+with key "standup_mix"), so that the policy takes the motion over; algorithm.standup_bc_coef adds an imitation term
+to the PPO step (HopAids.standup_term). The deployed policy never sees a reference.
 """
 from __future__ import annotations
 
