@@ -199,6 +199,8 @@ algorithm:
   standup_bc_coef: 0.0        # not in the paper (0 = off): weight of L_standup_bc, the mean squared gap between the
                               # actor's mean and the playing reference stand-up on the teachers' rows, a term of the
                               # PPO step's loss (stair_aids.HopAids.standup_term)
+  standup_blend_s: 0.0        # s over which each keyframe of the reference stand-up is reached linearly from the one
+                              # before (0 = steps, the probe's motion)
   standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;
                               # the motions' last keyframes are poses passed through, not held: docs/choices.md)
 

@@ -394,7 +394,8 @@ class HopAids:
         """The reference stand-up for env's lying states (loaded once per list of states)."""
         states = tuple(env.cfg["init"]["fallen_states"])
         if self.standup is None or self.standup[0] != states:
-            self.standup = (states, StandupReference(self.alg["standup_ref"], list(states)))
+            blend = int(round(self.alg["standup_blend_s"] / env.dt))
+            self.standup = (states, StandupReference(self.alg["standup_ref"], list(states), blend))
         return self.standup[1]
 
     def imitation_step(self, mb_t: Group) -> dict:

@@ -24,7 +24,7 @@ from config import ConfigError
 class StandupReference:
     """The motions of a standup_probe.py --save file, for the lying states `states` (env.init.fallen_states)."""
 
-    def __init__(self, path: str, states: list):
+    def __init__(self, path: str, states: list, blend_steps: int = 0):
         full = os.path.join(os.path.dirname(os.path.abspath(__file__)), path)    # relative: to this folder
         if not os.path.isfile(full):
             raise ConfigError(f"algorithm.standup_ref={path!r}: no such file (python standup_probe.py --save {path})")
@@ -38,17 +38,24 @@ class StandupReference:
         self.actions = np.array([motions[s]["actions"] for s in states], np.float64)
         self.end_steps = np.array([motions[s]["end_steps"] for s in states], np.int64)
         self.k = self.end_steps.shape[1]
+        self.blend = int(blend_steps)     # policy steps over which a keyframe is reached from the one before
         self.horizon = np.array([motions[s]["horizon_steps"] for s in states], np.int64)
 
     def actions_for(self, start_state: np.ndarray, episode_step: np.ndarray, stood_up: np.ndarray) -> np.ndarray:
         """(N, 8) reference actions of robots whose episode started in fallen state `start_state` (-1: upright)
         at `episode_step` (policy steps since the reset), NaN where none plays: upright starts, robots that have been
-        upright this episode, and from the horizon on."""
+        upright this episode, and from the horizon on. With blend_steps > 0 each keyframe is reached linearly over
+        that many steps from the one before (not the probe's motion: a target the robot's state can follow)."""
         lying = start_state >= 0
         s = np.where(lying, start_state, 0)
         ends = self.end_steps[s]                                               # (N, K)
         frame = np.minimum((episode_step[:, None] >= ends).sum(1), self.k - 1)   # the keyframe playing
         on = lying & ~stood_up & (episode_step < self.horizon[s])
         out = self.actions[s, frame]
+        if self.blend:      # linear from the keyframe before (the default pose, 0, before the first)
+            before = np.where(frame[:, None] > 0, self.actions[s, np.maximum(frame - 1, 0)], 0.0)
+            since = episode_step - np.where(frame > 0, ends[np.arange(len(s)), np.maximum(frame - 1, 0)], 0)
+            w = np.minimum(since / self.blend, 1.0)[:, None]
+            out = before + w * (out - before)
         out[~on] = np.nan
         return out

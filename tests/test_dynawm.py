@@ -583,7 +583,7 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
                                                     "horizon_steps": 250}}}))
 
     class LyingEnv(FakeEnv):
-        cfg = {"init": {"fallen_states": ["back"]}}
+        cfg, dt = {"init": {"fallen_states": ["back"]}}, 0.02
         start_state, episode_step, stood_up = np.array([0] + [-1] * 7), np.zeros(8, np.int64), np.zeros(8, bool)
         projected_gravity = np.tile([1.0, 0.0, 0.0], (8, 1))            # every robot on its side
 

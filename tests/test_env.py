@@ -960,6 +960,11 @@ def test_the_reference_standup_plays_each_states_keyframes_until_upright(tmp_pat
     # upright start: none; back at 5: its second keyframe; front at 2 and 3: first and second; at the horizon and
     # once upright: none
     np.testing.assert_array_equal(got, [np.nan, -2.0, 1.0, 2.0, np.nan, np.nan])
+    # blended over 4 steps: front at 2 is half way from the default pose (0) to 1; at 5, 2 steps into its second
+    # keyframe, half way from 1 to 2; back at 5, 0 steps into its second, still at its first (-1)
+    blended = StandupReference(str(path), ["back", "front"], blend_steps=4)
+    got = blended.actions_for(np.array([1, 1, 0]), np.array([2, 5, 5]), np.zeros(3, bool))[:, 0]
+    np.testing.assert_allclose(got, [0.5, 1.5, -1.0])
     with pytest.raises(ConfigError, match="no such file"):
         StandupReference(str(tmp_path / "missing.json"), ["back"])
     with pytest.raises(ConfigError, match="has no motion for left"):
