@@ -202,7 +202,7 @@ algorithm:
   standup_blend_s: 0.0        # s over which each keyframe of the reference stand-up is reached linearly from the one
                               # before (0 = steps, the probe's motion)
   standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;
-                              # the motions' last keyframes are poses passed through, not held: docs/choices.md)
+                              # the motions' last keyframes are poses passed through near upright, not stances)
 
 policy:
   # Sizes: the paper gives none; CTS re-implementations use [512, 256] encoders, 32-d latent, [512, 256, 128]
