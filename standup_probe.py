@@ -38,7 +38,7 @@ class _Scene:
     def __init__(self, state: str, n: int, k: int):
         cfg = config.default_env_config()
         cfg["sim"]["nthread"] = 1
-        self.ctl, self.k, self.n = cfg["control"], k, n
+        self.ctl, self.k = cfg["control"], k
         self.e = envmod.WheelLeggedEnv(recovery.recovery_env_cfg(cfg, state), n, seed=1, privileged=False)
         lo, hi = np.array([self.e.model.joint(j).range for j in JOINT_NAMES]).T   # the legs' joint ranges (rad) ...
         lo[WHEEL], hi[WHEEL] = -1.0, 1.0                                          # ... and the wheels' actions
