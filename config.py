@@ -216,6 +216,7 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_cue": "distance",    # the reference hop began by its distance zones
     "env.rewards.hop_ref_touch": CURRENT,     # unused with the distance cue
     "env.rewards.hop_ref_times": CURRENT,
+    "env.rewards.hop_ref_wheel": [],          # the policy drove the wheels under the reference hop
     "algorithm.lambda_action": 0.0,           # the student learned from L_moment + λ·L_mse alone
     "algorithm.standup_mix": 0.0,             # no reference stand-up
     "algorithm.standup_mix_iterations": CURRENT,   # unused when standup_mix is 0

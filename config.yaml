@@ -109,6 +109,8 @@ env:
                               # crouch, extension and tuck begin; the tuck lasts until the wheel's centre is over the riser
     hop_ref_knee: [1.6, 0.6, 2.2]     # rad, knee reference of the three zones (default pose 1.0)
     hop_ref_lean: [0.0, 0.0, 0.0]     # rad added to the hips' -knee / 2 in the three zones (env.hop_ref_actions)
+    hop_ref_wheel: []         # wheel actions of the three phases (x wheel_action_scale rad/s; null: the policy's in that
+                              # phase); []: the policy's wheels throughout (hop_probe.py searches them)
     hop_ref_sigma: 0.3        # rad, width of stairs_hop_ref's exp(-(q_knee - q_ref)^2 / sigma^2)
     hop_ref_lookahead: 0.2    # m past a wheel's front searched for a riser
     hop_ref_min_rise: 0.03    # m, a terrain rise this high above the ground under the wheel counts as a riser

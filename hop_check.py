@@ -17,7 +17,7 @@ from report import _lane, write_json
 
 def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per_lane: int, seed: int,
                       noise=False, overrides=(), tread=0.32, num_steps=6, command_vx=0.4, episode_s=14.0,
-                      mixes=(1.0,)) -> dict:
+                      mixes=(1.0,), start_x=None, reference=None) -> dict:
     """Play the config's reference hop over the teacher on box stairs, one lane per riser: the teacher drives
     (wheels, abad) and the hips and knees follow env.hop_ref_actions near each riser. A check that the
     stairs_hop_ref aid rewards a motion that climbs at all; not a policy. With mixes other than 1 the robots
@@ -27,23 +27,25 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     (0..num_steps), whether it fell (before its base came within 0.5 m of the top landing's end, where its
     trial ends), and on the step before the fall its projected gravity along the base x
     (> 0: pitched nose-down) and its speed up the stairs (world x, m/s, an exponential mean over the last
-    ~0.5 s, so that the tip itself weighs little)."""
+    ~0.5 s, so that the tip itself weighs little), and the highest both wheels' bottoms came at once while its trial ran (m). `reference` (env -> (N, 8), NaN: the teacher's) replaces
+    env.hop_ref_actions (hop_probe.py's per-robot hops); `start_x` moves the spawn point along the run-up."""
     from evaluate import choose_policy, make_actor, make_env, scene_env_cfg
     lanes = [_lane(tread, h, num_steps) for h in risers]
-    c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides)
+    c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides, start_x=start_x)
     n = len(lanes) * len(mixes) * agents_per_lane
     env = make_env(c, n, seed, ckpt)
     act = make_actor(agent, choose_policy(agent, "teacher"))
+    reference = reference or (lambda e: e.hop_ref_actions())
     rw = env.cfg["rewards"]
     lane = env.terrain_type.copy()                       # robots alternate lanes (i % lanes), then mixes
     mix = np.asarray(mixes, dtype=float)[(np.arange(n) // len(lanes)) % len(mixes)]
     riser = np.asarray(risers, dtype=float)[lane]
     first_riser = np.broadcast_to(env.stairs_start_x, (n,))
-    reached, fell, alive = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool)
+    reached, fell, alive, lift = np.zeros(n, np.int64), np.zeros(n, bool), np.ones(n, bool), np.zeros(n)
     fall_gx, fall_vx, vx = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
     obs = env.reset()
     for _ in range(int(episode_s / env.dt) - 1):
-        ref = env.hop_ref_actions()                      # NaN outside the zones: the teacher's action stays
+        ref = reference(env)                             # NaN outside the zones: the teacher's action stays
         a = act(obs)
         a = np.where(np.isnan(ref), a, (1.0 - mix[:, None]) * a + mix[:, None] * ref).astype(np.float32)
         vx += (env.dt / 0.5) * (env.last_base_vel_w[:, 0] - vx)   # world velocity of the latest step
@@ -58,12 +60,13 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
         alive &= env.base_pos[:, 0] < env.stairs_end_x - 0.5
         # a tread k is reached when both wheels' bottoms stand at k risers (+-2 cm) past its riser
         h = env.wheel_pos_w[:, :, 2] - env.wheel_radius
+        lift = np.where(alive, np.maximum(lift, h.min(1)), lift)
         k = np.clip(np.round(h / riser[:, None]).min(1), 0, num_steps).astype(np.int64)
         past = env.wheel_pos_w[:, :, 0].min(1) > first_riser + (k - 1) * tread
         level = (np.abs(h - (k * riser)[:, None]) < 0.02).all(1)
         reached = np.where(alive & past & level, np.maximum(reached, k), reached)
     return {"lane": lane, "mix": mix, "riser": riser, "treads": reached, "fell": fell, "fall_gx": fall_gx,
-            "fall_vx": fall_vx, "num_steps": num_steps, "tread": tread, "command_vx": command_vx,
+            "fall_vx": fall_vx, "lift": lift, "num_steps": num_steps, "tread": tread, "command_vx": command_vx,
             "zones": list(rw["hop_ref_zones"]), "knee": list(rw["hop_ref_knee"]), "lean": list(rw["hop_ref_lean"])}
 
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from config import ConfigError
-from robot import HIP, KNEE
+from robot import HIP, KNEE, WHEEL
 from standup_ref import StandupReference
 
 if TYPE_CHECKING:                       # type hints only: dynawm.py imports this file, and env.py needs no torch
@@ -32,13 +32,42 @@ def contact_phase(since_touch: np.ndarray, times) -> np.ndarray:
     return np.select([t < 0, t < times[0], t < times[1]], [-1, 0, 1], 2)
 
 
+def distance_phase(d: np.ndarray, zones) -> np.ndarray:
+    """Phase of the distance-cued reference hop at riser distances `d` (m, any shape): 0 crouch for
+    zones[0] >= d > zones[1], 1 extension for zones[1] >= d > zones[2], 2 tuck for d <= zones[2], -1 outside the
+    zones (no riser ahead, or too far)."""
+    d0, d1, d2 = zones
+    return np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [0, 1, 2], -1)
+
+
+def phase_values(phase: np.ndarray, values) -> np.ndarray:
+    """The per-phase `values` (crouch, extension, tuck) at `phase` (any shape, -1: NaN). `values` is one triple, or
+    one triple per robot (N, 3) with phase (N,)."""
+    v = np.asarray(values, float)
+    i = np.maximum(phase, 0)
+    picked = v[i] if v.ndim == 1 else np.take_along_axis(v, i[:, None], 1)[:, 0]
+    return np.where(phase >= 0, picked, np.nan)
+
+
 def hop_reference(d: np.ndarray, zones, knee) -> np.ndarray:
     """Knee reference (rad) of the reference hop (rewards.hop_ref_*) at riser distances `d` (m, any shape):
-    knee[0] (crouch) for zones[0] >= d > zones[1], knee[1] (extension) for zones[1] >= d > zones[2], knee[2]
-    (tuck) for d <= zones[2]; NaN outside the zones (no riser ahead, or too far). Any per-zone triple works
-    as `knee` (hop_ref_actions passes the hip leans too)."""
-    d0, d1, d2 = zones
-    return np.select([(d <= d0) & (d > d1), (d <= d1) & (d > d2), d <= d2], [float(k) for k in knee], np.nan)
+    knee[distance_phase(d, zones)], NaN outside the zones."""
+    return phase_values(distance_phase(d, zones), knee)
+
+
+def phase_actions(phase: np.ndarray, knee, lean, wheel, default_joint_pos: np.ndarray, scale: float) -> np.ndarray:
+    """(N, 8) actions of the reference hop at the robots' phases (N,): both knees at knee[phase], both hips at
+    -knee / 2 (the wheel under the hip, both links 0.22 m) + lean[phase], both wheels at the action wheel[phase]
+    (None, NaN or an empty `wheel`: NaN, the policy's); NaN for abad, and for every joint where phase is -1. knee, lean,
+    wheel: one value per phase, or (N, 3) with one triple per robot (hop_probe.py's search)."""
+    q = phase_values(phase, knee)
+    out = np.full((len(phase), 8), np.nan)
+    for k, h in zip(KNEE, HIP):
+        out[:, k] = (q - default_joint_pos[k]) / scale
+        out[:, h] = (-q / 2 + phase_values(phase, lean) - default_joint_pos[h]) / scale
+    if np.size(wheel):
+        out[:, WHEEL] = phase_values(phase, wheel)[:, None]
+    return out
 
 
 class StairAids:
@@ -72,6 +101,9 @@ class StairAids:
         if cue not in ("distance", "contact"):
             raise ConfigError(f"env.rewards.hop_ref_cue must be distance or contact, got '{cue}'")
         self.contact_cue = cue == "contact"
+        if len(cfg["rewards"]["hop_ref_wheel"]) not in (0, 3):
+            raise ConfigError("env.rewards.hop_ref_wheel must be [] (the policy's wheels) or one wheel action (or null) "
+                              f"per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
         self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
 
     # ------------------------------------------------------------------------------------------
@@ -150,7 +182,7 @@ class StairAids:
         # hop over the shipped teacher that lands on 12 cm box treads (docs/experiments.md).
         r = self.env.cfg["rewards"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
-        ref = self._hop_targets(r["hop_ref_knee"], d)
+        ref = phase_values(self._hop_phase(d), r["hop_ref_knee"])
         in_zone = ~np.isnan(ref)
         err = np.where(in_zone, self.env.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
         return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
@@ -165,20 +197,15 @@ class StairAids:
     # The reference hop, the terrain under and ahead of the wheels, the stall timer
     # ------------------------------------------------------------------------------------------
     def hop_ref_actions(self) -> np.ndarray:
-        """(N, 8) actions of the reference hop (rewards.hop_ref_*) where the stepping aids are on: both knees at
-        hop_reference of the leading wheel's riser distance (a symmetric hop), both hips at -knee / 2, which keeps
-        the wheel under the hip (both links 0.22 m), plus the zone's hop_ref_lean; NaN elsewhere, and always for
-        abad and wheels."""
+        """(N, 8) actions of the reference hop (rewards.hop_ref_*) where the stepping aids are on: phase_actions at
+        the leading wheel's phase (a symmetric hop), the wheels at hop_ref_wheel where it is set; NaN elsewhere,
+        and always for abad."""
         env = self.env
-        r, scale = env.cfg["rewards"], env.cfg["control"]["leg_action_scale"]
+        r = env.cfg["rewards"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        q = np.where(self._stepping_aid_on(), self._hop_targets(r["hop_ref_knee"], d), np.nan)
-        lean = self._hop_targets(r["hop_ref_lean"], d)      # NaN q makes the hips NaN too
-        out = np.full((env.num_envs, 8), np.nan)
-        for knee, hip in zip(KNEE, HIP):
-            out[:, knee] = (q - env.default_joint_pos[knee]) / scale
-            out[:, hip] = (-q / 2 + lean - env.default_joint_pos[hip]) / scale
-        return out
+        phase = np.where(self._stepping_aid_on(), self._hop_phase(d), -1)
+        return phase_actions(phase, r["hop_ref_knee"], r["hop_ref_lean"], r["hop_ref_wheel"], env.default_joint_pos,
+                             env.cfg["control"]["leg_action_scale"])
 
     def _update_touch(self):
         """Contact cue: the time since the leading wheel's front touched a riser (within hop_ref_touch of its face),
@@ -190,16 +217,15 @@ class StairAids:
         over = ~np.isfinite(d) | (t > r["hop_ref_times"][1] + 1.0)
         self.since_touch = np.where(over, np.nan, t)
 
-    def _hop_targets(self, values, d: np.ndarray) -> np.ndarray:
-        """The reference hop's per-phase `values` (crouch, extension, tuck) at the robots' (or wheels', d (N, 2))
-        phases: by the riser distance d in hop_ref_zones, or with the contact cue by the time since the touch (the
-        same for both wheels); NaN where there is no hop."""
+    def _hop_phase(self, d: np.ndarray) -> np.ndarray:
+        """The reference hop's phase (-1 none, 0 crouch, 1 extension, 2 tuck) of the robots (d (N,)) or wheels
+        (d (N, 2)): by the riser distance d in hop_ref_zones, or with the contact cue by the time since the touch
+        (the same for both wheels)."""
         r = self.env.cfg["rewards"]
         if not self.contact_cue:
-            return hop_reference(d, r["hop_ref_zones"], values)
+            return distance_phase(d, r["hop_ref_zones"])
         phase = contact_phase(self.since_touch, r["hop_ref_times"])
-        out = np.where(phase >= 0, np.asarray(values, float)[np.maximum(phase, 0)], np.nan)
-        return np.broadcast_to(out.reshape(out.shape + (1,) * (d.ndim - 1)), d.shape)
+        return np.broadcast_to(phase.reshape(phase.shape + (1,) * (d.ndim - 1)), d.shape)
 
     def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
         """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point

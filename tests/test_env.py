@@ -623,15 +623,20 @@ def test_risers_passed_by_a_robot_placed_on_a_known_tread():
 def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_flat_ground():
     """hop_ref_cue contact: robot 0 is moved toward its lane's first riser, the leading wheel's front 10, 5, 2 cm from
     its face, then touching it; robot 1 the same on the flat field. The clock starts at the touch, the phases follow
-    hop_ref_times (crouch, extension at 0.09 s, tuck at 0.25 s), and the flat field's robot never hops."""
+    hop_ref_times (crouch, extension at 0.09 s, tuck at 0.25 s) with hop_ref_wheel's wheel actions, and the flat
+    field's robot never hops. hop_probe.py's per-robot hop with the same values gives the same actions."""
+    import hop_probe
     over = ("env.terrain.mode=stairs", "env.terrain.stairs.flat_field_columns=1", "env.init.fallen_prob=0.0",
             "env.randomization.enabled=false", "env.rewards.hop_ref_cue=contact", "env.rewards.hop_ref_times=[0.09,0.25]",
-            *HOP_REF)
+            "env.rewards.hop_ref_wheel=[-0.3,0.8,0.1]", *HOP_REF)
     e = make_env(2, overrides=over, lanes=[LANE])
     e.reset()
     e.commands[:, 0] = 0.5
     riser = e.terrain.lane_start_x[0]
-    seen, knees = [], []
+    seen, knees, wheels = [], [], []
+    rows = {"knee": np.tile([1.6, 0.6, 2.2], (2, 1)), "lean": np.zeros((2, 3)), "wheel": np.tile([-0.3, 0.8, 0.1], (2, 1)),
+            "times": np.tile([0.09, 0.25], (2, 1))}
+    probe = hop_probe.per_robot_reference(rows)
     for gap in (0.10, 0.05, 0.02) + (0.0,) * 16:
         e._qpos[:, 0] = e._qpos[:, 0] - e.wheel_pos_w[:, :, 0].max(1) + riser - e.wheel_radius - gap
         e.batch.forward()
@@ -639,14 +644,38 @@ def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_fl
         e.aids.after_physics()
         seen.append(e.aids.since_touch.copy())
         knees.append(e.hop_ref_actions()[:, 2] * 0.25 + 1.0)      # knee_L reference (rad)
-    seen, knees = np.array(seen), np.array(knees)
+        wheels.append(e.hop_ref_actions()[:, [3, 7]])
+        np.testing.assert_array_equal(probe(e), e.hop_ref_actions())
+    seen, knees, wheels = np.array(seen), np.array(knees), np.array(wheels)
     assert np.isnan(seen[:3, 0]).all() and seen[3:, 0] == pytest.approx(0.02 * np.arange(16))
     assert np.isnan(seen[:, 1]).all() and np.isnan(knees[:, 1]).all()           # the flat field: no riser, no hop
     assert np.isnan(knees[:3, 0]).all()
     assert knees[3:8, 0] == pytest.approx([1.6] * 5) and knees[8:16, 0] == pytest.approx([0.6] * 8)   # 0-0.08, 0.1-0.24 s
     assert knees[16:, 0] == pytest.approx([2.2] * 3)                              # the tuck from 0.26 s
+    assert np.isnan(wheels[:3]).all() and np.isnan(wheels[:, 1]).all()
+    assert (wheels[3:8, 0] == -0.3).all() and (wheels[8:16, 0] == 0.8).all() and (wheels[16:, 0] == 0.1).all()
     with pytest.raises(C.ConfigError, match="hop_ref_cue"):
         make_env(1, overrides=("env.rewards.hop_ref_cue=sound",))
+    with pytest.raises(C.ConfigError, match=r"hop_ref_wheel must be \[\] .* got \[0.1, 0.2\]"):
+        make_env(1, overrides=("env.rewards.hop_ref_wheel=[0.1,0.2]",))
+
+
+def test_hop_probe_starts_from_a_saved_hop_and_decodes_it_back(tmp_path):
+    """A hop as hop_probe.py --save writes it, read by --init: the search's mean decodes to the saved knee, lean,
+    wheels (null: the teacher's, NaN) and phase times; without --init the search starts at the distance cue's hop."""
+    import json
+    import hop_probe
+    saved = {"knee": [2.4, -0.2, 2.4], "lean": [-0.3, 0.2, 0.6], "wheel": [-0.3, 0.7, None], "times": [0.09, 0.17]}
+    (tmp_path / "hop.json").write_text(json.dumps(saved))
+    mu, sd = hop_probe.initial_search(str(tmp_path / "hop.json"))
+    p = hop_probe.decode(mu[None], (-0.5, 2.6), wheel_phases=2)
+    assert p["knee"][0].tolist() == saved["knee"] and p["lean"][0].tolist() == saved["lean"]
+    assert p["wheel"][0, :2].tolist() == [-0.3, 0.7] and np.isnan(p["wheel"][0, 2])
+    assert p["times"][0] == pytest.approx(saved["times"])
+    assert hop_probe.decode(mu[None], (0.0, 2.6), wheel_phases=0)["wheel"].shape == (1, 0)
+    assert hop_probe.decode(mu[None], (0.0, 2.6), wheel_phases=2)["knee"][0, 1] == 0.0      # clipped to the range
+    mu0, sd0 = hop_probe.initial_search("")
+    assert mu0[:6].tolist() == [1.6, 0.6, 2.2, 0.0, 0.0, 0.5] and (sd == sd0 / 2).all()
 
 
 # -- §IV-A's fallen starts and recoverable falls -----------------------------------------------
