@@ -217,6 +217,9 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_touch": CURRENT,     # unused with the distance cue
     "env.rewards.hop_ref_times": CURRENT,
     "env.rewards.hop_ref_wheel": [],          # the policy drove the wheels under the reference hop
+    "env.rewards.scales.standup_track": 0.0,  # no stand-up tracking reward
+    "env.rewards.standup_track_ref": CURRENT,     # unused when the term weighs 0
+    "env.rewards.standup_track_sigma": CURRENT,
     "algorithm.lambda_action": 0.0,           # the student learned from L_moment + λ·L_mse alone
     "algorithm.standup_mix": 0.0,             # no reference stand-up
     "algorithm.standup_mix_iterations": CURRENT,   # unused when standup_mix is 0

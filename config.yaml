@@ -111,6 +111,8 @@ env:
     hop_ref_lean: [0.0, 0.0, 0.0]     # rad added to the hips' -knee / 2 in the three zones (env.hop_ref_actions)
     hop_ref_wheel: []         # wheel actions of the three phases (x wheel_action_scale rad/s; null: the policy's in that
                               # phase); []: the policy's wheels throughout (hop_probe.py searches them)
+    standup_track_ref: standup_refs.json   # the motions standup_track follows (standup_probe.py --save)
+    standup_track_sigma: 0.5  # rad, width of standup_track's exp(-mean_legs (q - q_ref)^2 / sigma^2)
     hop_ref_sigma: 0.3        # rad, width of stairs_hop_ref's exp(-(q_knee - q_ref)^2 / sigma^2)
     hop_ref_lookahead: 0.2    # m past a wheel's front searched for a riser
     hop_ref_min_rise: 0.03    # m, a terrain rise this high above the ground under the wheel counts as a riser
@@ -139,6 +141,7 @@ env:
       stairs_hop_ref: 0.0     # stepping aid on stairs-up tiles, not in Table III: 0 = the paper (docs/choices.md)
       stairs_climb: 0.0       # stepping aid on stairs-up tiles, not in Table III: 0 = the paper; per metre of new height
       stall: 0.0              # x dt = reward per stall termination (termination.stall_time_s); not in Table III
+      standup_track: 0.0      # tracking of the reference stand-up while it plays (lying starts), not in Table III: 0 = the paper
   termination:
     contact_bodies: [base, abad_L, abad_R]   # contact here ends the episode. Not thigh/shank: the shank
                               # touches the nosing on every climb of a riser above ~12 cm (docs/choices.md)

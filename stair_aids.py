@@ -1,4 +1,5 @@
-"""The stair aids that are not in the paper: the environment side (StairAids) and the learner's action mix (HopAids).
+"""The stair aids that are not in the paper: the environment side (StairAids) and the learner's action mix (HopAids);
+with them the reference stand-up's tracking reward and action mix, aids of the same kind.
 
 None of this is in the paper (docs/choices.md): in its config every aid term weighs 0, stall_time_s is 0 and
 algorithm.hop_mix = hop_bc_coef = 0, and then the aids change nothing. Environment side: the stepping-aid rewards,
@@ -15,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from config import ConfigError
-from robot import HIP, KNEE, WHEEL
+from robot import HIP, KNEE, LEG, WHEEL
 from standup_ref import StandupReference
 
 if TYPE_CHECKING:                       # type hints only: dynawm.py imports this file, and env.py needs no torch
@@ -105,6 +106,10 @@ class StairAids:
             raise ConfigError("env.rewards.hop_ref_wheel must be [] (the policy's wheels) or one wheel action (or null) "
                               f"per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
         self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
+        # the reference stand-up that standup_track follows (loaded only while the term weighs something)
+        self.standup = StandupReference(cfg["rewards"]["standup_track_ref"], list(cfg["init"]["fallen_states"]),
+                                        key="env.rewards.standup_track_ref") \
+            if cfg["rewards"]["scales"]["standup_track"] != 0.0 else None
 
     # ------------------------------------------------------------------------------------------
     # Hooks: WheelLeggedEnv calls these from its step and reset
@@ -186,6 +191,17 @@ class StairAids:
         in_zone = ~np.isnan(ref)
         err = np.where(in_zone, self.env.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
         return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
+
+    def _reward_standup_track(self):
+        # Not in Table III (weight 0 = the paper): a tracking reward for the reference stand-up (standup_ref.py), as
+        # DeepMimic's pose reward, so that PPO learns the motion on the robot's own states rather than the mix's.
+        # While a lying-start robot's motion plays, exp(-mean over the six leg joints of (q - q_ref)^2 / sigma^2),
+        # q_ref the position target of the keyframe its action of this step was taken at; 0 elsewhere.
+        env, r = self.env, self.env.cfg["rewards"]
+        ref = self.standup.actions_for(env.start_state, np.maximum(env.episode_step - 1, 0), env.stood_up)
+        q_ref = env.default_joint_pos[LEG] + env.cfg["control"]["leg_action_scale"] * ref[:, LEG]
+        err = np.mean(np.square(env.joint_pos[:, LEG] - q_ref), axis=1) / r["standup_track_sigma"] ** 2
+        return np.where(np.isnan(err), 0.0, np.exp(-np.nan_to_num(err)))
 
     def _reward_stall(self):
         # Not in Table III (weight 0 = the paper): 1 on the step a stall ends the episode (termination.stall_time_s),

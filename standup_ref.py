@@ -22,17 +22,18 @@ from config import ConfigError
 
 
 class StandupReference:
-    """The motions of a standup_probe.py --save file, for the lying states `states` (env.init.fallen_states)."""
+    """The motions of a standup_probe.py --save file, for the lying states `states` (env.init.fallen_states); `key`
+    names the config key of the file in errors."""
 
-    def __init__(self, path: str, states: list, blend_steps: int = 0):
+    def __init__(self, path: str, states: list, blend_steps: int = 0, key: str = "algorithm.standup_ref"):
         full = os.path.join(os.path.dirname(os.path.abspath(__file__)), path)    # relative: to this folder
         if not os.path.isfile(full):
-            raise ConfigError(f"algorithm.standup_ref={path!r}: no such file (python standup_probe.py --save {path})")
+            raise ConfigError(f"{key}={path!r}: no such file (python standup_probe.py --save {path})")
         with open(full) as f:
             motions = json.load(f)["states"]
         missing = [s for s in states if s not in motions]
         if missing:
-            raise ConfigError(f"algorithm.standup_ref={path!r} has no motion for {', '.join(missing)} "
+            raise ConfigError(f"{key}={path!r} has no motion for {', '.join(missing)} "
                               f"(env.init.fallen_states)")
         # per state index (one --save file: every motion has the same K keyframes): actions (S, K, 8), end steps (S, K)
         self.actions = np.array([motions[s]["actions"] for s in states], np.float64)

@@ -998,3 +998,26 @@ def test_the_reference_standup_plays_each_states_keyframes_until_upright(tmp_pat
         StandupReference(str(tmp_path / "missing.json"), ["back"])
     with pytest.raises(ConfigError, match="has no motion for left"):
         StandupReference(str(path), ["back", "left"])
+
+
+def test_the_standup_tracking_reward_pays_for_the_references_leg_pose_while_it_plays(tmp_path):
+    """standup_track by hand: a motion of one keyframe, actions 0.4 on every leg joint (0.25 rad per unit: targets
+    0.1 rad off the default pose). Legs on the targets pay 1; 0.5 rad off each, sigma 0.5: exp(-1); an upright start,
+    and a robot that has been upright, 0."""
+    import json
+    path = tmp_path / "refs.json"
+    motion = {"actions": [[0.4, 0.4, 0.4, 0.0, 0.4, 0.4, 0.4, 0.0]], "end_steps": [10], "horizon_steps": 250}
+    path.write_text(json.dumps({"states": {"back": motion}}))
+    e = make_env(4, overrides=FALLEN + FLAT + ("env.init.fallen_states=[back]", "env.rewards.scales.standup_track=1.0",
+                                               f"env.rewards.standup_track_ref={path}", "env.rewards.standup_track_sigma=0.5",
+                                               "env.control.leg_action_scale=0.25"))
+    e.reset()
+    e.episode_step[:] = 3
+    e.start_state[:] = [0, 0, -1, 0]
+    e.stood_up[:] = [False, False, False, True]
+    target = e.default_joint_pos + 0.25 * np.array(motion["actions"][0])
+    e.joint_pos[:] = target
+    e.joint_pos[1, [0, 1, 2, 4, 5, 6]] += 0.5
+    assert e.aids._reward_standup_track() == pytest.approx([1.0, math.exp(-1.0), 0.0, 0.0])
+    assert "standup_track" in e.reward_terms
+    assert make_env(1, overrides=FLAT).aids.standup is None           # weight 0: no motion file is read
