@@ -122,7 +122,7 @@ env:
     hop_ref_touch: 0.015      # m of riser_distance at which a wheel touches the riser (contact cue): at contact it
                               # reads 0.003-0.013 (1 cm samples of a 1 cm height map), 2 cm before it 0.023
     hop_ref_times: [0.1, 0.25]   # s after the touch where the extension and the tuck begin (the crouch before them);
-                              # the tuck lasts until the wheel's centre is over the riser (or 1 s)
+                              # the tuck lasts until both wheels have landed on the tread (or 1 s)
     scales:
       tracking_lin_vel: 7.0
       tracking_ang_vel: 4.0

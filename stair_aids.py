@@ -75,7 +75,7 @@ class StairAids:
     """The stair aids of one WheelLeggedEnv, reading the env's state; per-robot state of their own below."""
 
     # checkpoint state (env.state_dict); absent from checkpoints older than the aids: each keeps its reset value
-    STATE_ARRAYS = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch")
+    STATE_ARRAYS = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "touch_ground")
 
     def __init__(self, env):
         self.env = env
@@ -106,6 +106,7 @@ class StairAids:
             raise ConfigError("env.rewards.hop_ref_wheel must be [] (the policy's wheels) or one wheel action (or null) "
                               f"per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
         self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
+        self.touch_ground = np.zeros(N)             # m, the ground under the lower wheel's centre at that touch
         # the reference stand-up that standup_track follows (loaded only while the term weighs something)
         self.standup = StandupReference(cfg["rewards"]["standup_track_ref"], list(cfg["init"]["fallen_states"]),
                                         key="env.rewards.standup_track_ref") \
@@ -225,12 +226,17 @@ class StairAids:
 
     def _update_touch(self):
         """Contact cue: the time since the leading wheel's front touched a riser (within hop_ref_touch of its face),
-        the clock of the hop's phases; it ends when no riser is within the lookahead any more (the wheel's centre is
-        over it, or the robot backed off) or 1 s into the tuck."""
+        the clock of the hop's phases. It ends once both wheels' centres stand hop_ref_min_rise above the ground of
+        the touch (the hop has landed on the tread, where the next riser may already be within the lookahead), when
+        no riser is within the lookahead any more (the robot backed off, or passed it), or 1 s into the tuck."""
         r, dt = self.env.cfg["rewards"], self.env.dt
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        t = np.where(np.isnan(self.since_touch), np.where(d <= r["hop_ref_touch"], 0.0, np.nan), self.since_touch + dt)
-        over = ~np.isfinite(d) | (t > r["hop_ref_times"][1] + 1.0)
+        ground = self._ground_under_wheels()
+        touch = np.isnan(self.since_touch) & (d <= r["hop_ref_touch"])
+        self.touch_ground = np.where(touch, ground, self.touch_ground)
+        t = np.where(np.isnan(self.since_touch), np.where(touch, 0.0, np.nan), self.since_touch + dt)
+        landed = ground > self.touch_ground + r["hop_ref_min_rise"]
+        over = ~np.isfinite(d) | landed | (t > r["hop_ref_times"][1] + 1.0)
         self.since_touch = np.where(over, np.nan, t)
 
     def _hop_phase(self, d: np.ndarray) -> np.ndarray:

@@ -233,7 +233,7 @@ def test_state_dict_keys_are_the_checkpoint_format():
         "episode_step", "command_timer", "heading_cmd", "episode_sums", "commanded_distance", "obs_history",
         "friction", "restitution", "added_mass", "com_offset", "motor_strength", "kp_factor", "kd_factor",
         "terrain_level", "env_origins", "_expected_time", "down_steps", "start_state", "stood_up",
-        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
+        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "touch_ground", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
     state["stall_timer"][:] = 0.5               # state_dict holds copies
     e.load_state_dict(state)
     assert e.stall_timer.tolist() == [0.5, 0.5]
@@ -622,7 +622,7 @@ def test_risers_passed_by_a_robot_placed_on_a_known_tread():
 
 def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_flat_ground():
     """hop_ref_cue contact: robot 0 is moved toward its lane's first riser, the leading wheel's front 10, 5, 2 cm from
-    its face, then touching it; robot 1 the same on the flat field. The clock starts at the touch, the phases follow
+    its face, then touching it, at last onto the tread; robot 1 the same on the flat field. The clock starts at the touch, the phases follow
     hop_ref_times (crouch, extension at 0.09 s, tuck at 0.25 s) with hop_ref_wheel's wheel actions, and the flat
     field's robot never hops. hop_probe.py's per-robot hop with the same values gives the same actions."""
     import hop_probe
@@ -654,6 +654,15 @@ def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_fl
     assert knees[16:, 0] == pytest.approx([2.2] * 3)                              # the tuck from 0.26 s
     assert np.isnan(wheels[:3]).all() and np.isnan(wheels[:, 1]).all()
     assert (wheels[3:8, 0] == -0.3).all() and (wheels[8:16, 0] == 0.8).all() and (wheels[16:, 0] == 0.1).all()
+    # landed: both wheels' centres 5 cm onto the first tread; the next riser (0.32 m on) is within the 0.2 m
+    # lookahead of the wheels' fronts, but the hop is over
+    e._qpos[:, 0] += e.wheel_radius + 0.05
+    e._qpos[0, 2] += LANE["riser"]
+    e.batch.forward()
+    e._refresh_state()
+    assert np.isfinite(e.aids.riser_distance(0.2, 0.03)[0]).all()
+    e.aids.after_physics()
+    assert np.isnan(e.aids.since_touch).all() and np.isnan(e.hop_ref_actions()).all()
     with pytest.raises(C.ConfigError, match="hop_ref_cue"):
         make_env(1, overrides=("env.rewards.hop_ref_cue=sound",))
     with pytest.raises(C.ConfigError, match=r"hop_ref_wheel must be \[\] .* got \[0.1, 0.2\]"):
