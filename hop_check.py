@@ -27,8 +27,9 @@ def run_reference_hop(agent, ckpt: dict, cfg_env: dict, risers: list, agents_per
     (0..num_steps), whether it fell (before its base came within 0.5 m of the top landing's end, where its
     trial ends), and on the step before the fall its projected gravity along the base x
     (> 0: pitched nose-down) and its speed up the stairs (world x, m/s, an exponential mean over the last
-    ~0.5 s, so that the tip itself weighs little), and the highest both wheels' bottoms came at once while its trial ran (m). `reference` (env -> (N, 8), NaN: the teacher's) replaces
-    env.hop_ref_actions (hop_probe.py's per-robot hops); `start_x` moves the spawn point along the run-up."""
+    ~0.5 s, so that the tip itself weighs little), and the highest both wheels' bottoms came at once while its
+    trial ran (m). `reference` (env -> (N, 8), NaN: the teacher's) replaces env.hop_ref_actions (hop_probe.py's
+    per-robot hops); `start_x` moves the spawn point along the run-up."""
     from evaluate import choose_policy, make_actor, make_env, scene_env_cfg
     lanes = [_lane(tread, h, num_steps) for h in risers]
     c = scene_env_cfg(cfg_env, lanes, command_vx, episode_s, noise=noise, overrides=overrides, start_x=start_x)

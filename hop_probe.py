@@ -23,10 +23,11 @@ import argparse
 import json
 import sys
 
+import mujoco
 import numpy as np
 
 import hop_check
-from robot import JOINT_NAMES, KNEE
+from robot import JOINT_NAMES, KNEE, ROBOT_XML
 from stair_aids import contact_phase, phase_actions
 
 ELITE = 0.1                  # the share of candidates the search refits to
@@ -44,7 +45,8 @@ def decode(x: np.ndarray, knee_range, wheel_phases: int) -> dict:
     wheel = np.clip(x[:, 6:9], -1.0, 1.0)
     wheel[:, wheel_phases:] = np.nan
     return {"knee": np.clip(x[:, 0:3], *knee_range), "lean": np.clip(x[:, 3:6], -0.8, 0.8),
-            "wheel": wheel if wheel_phases else np.zeros((len(x), 0)), "times": np.stack([d[:, 0], d[:, 0] + d[:, 1]], 1)}
+            "wheel": wheel if wheel_phases else np.zeros((len(x), 0)),
+            "times": np.stack([d[:, 0], d[:, 0] + d[:, 1]], 1)}
 
 
 def initial_search(init: str) -> tuple:
@@ -96,9 +98,7 @@ def search(loaded: tuple, n: int, iterations: int, risers, num_steps: int, wheel
     cfg, agent, ckpt = loaded
     cfg_env = cfg["env"]
     cfg_env = {**cfg_env, "sim": {**cfg_env["sim"], "nthread": 1}}
-    import env as envmod
-    e = envmod.WheelLeggedEnv({**cfg_env, "terrain": {**cfg_env["terrain"], "mode": "flat"}}, 1, seed=0)
-    knee_range = tuple(e.model.joint(JOINT_NAMES[KNEE[0]]).range)
+    knee_range = tuple(mujoco.MjModel.from_xml_path(ROBOT_XML).joint(JOINT_NAMES[KNEE[0]]).range)
     rng = np.random.default_rng(seed)
     mu, sd = initial_search(init)
     for it in range(iterations):
@@ -136,7 +136,7 @@ def main(argv=None) -> None:
                    help="phases whose wheel action the search sets (the teacher's after them; 0: throughout)")
     p.add_argument("--init", default="", help="start the search from a hop that --save wrote")
     p.add_argument("--lookahead", type=float, default=0.2,
-                   help="m, hop_ref_lookahead: a touch's clock ends once no riser is this close ahead (a robot backed off)")
+                   help="m, hop_ref_lookahead: a touch's clock also ends once no riser is this close ahead")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", default="", help="write the chosen hop here (JSON)")
     a = p.parse_args(argv)

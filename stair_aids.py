@@ -50,17 +50,11 @@ def phase_values(phase: np.ndarray, values) -> np.ndarray:
     return np.where(phase >= 0, picked, np.nan)
 
 
-def hop_reference(d: np.ndarray, zones, knee) -> np.ndarray:
-    """Knee reference (rad) of the reference hop (rewards.hop_ref_*) at riser distances `d` (m, any shape):
-    knee[distance_phase(d, zones)], NaN outside the zones."""
-    return phase_values(distance_phase(d, zones), knee)
-
-
 def phase_actions(phase: np.ndarray, knee, lean, wheel, default_joint_pos: np.ndarray, scale: float) -> np.ndarray:
     """(N, 8) actions of the reference hop at the robots' phases (N,): both knees at knee[phase], both hips at
     -knee / 2 (the wheel under the hip, both links 0.22 m) + lean[phase], both wheels at the action wheel[phase]
-    (None, NaN or an empty `wheel`: NaN, the policy's); NaN for abad, and for every joint where phase is -1. knee, lean,
-    wheel: one value per phase, or (N, 3) with one triple per robot (hop_probe.py's search)."""
+    (None, NaN or an empty `wheel`: NaN, the policy's); NaN for abad, and for every joint where phase is -1.
+    knee, lean, wheel: one value per phase, or (N, 3) with one triple per robot (hop_probe.py's search)."""
     q = phase_values(phase, knee)
     out = np.full((len(phase), 8), np.nan)
     for k, h in zip(KNEE, HIP):
@@ -103,10 +97,10 @@ class StairAids:
             raise ConfigError(f"env.rewards.hop_ref_cue must be distance or contact, got '{cue}'")
         self.contact_cue = cue == "contact"
         if len(cfg["rewards"]["hop_ref_wheel"]) not in (0, 3):
-            raise ConfigError("env.rewards.hop_ref_wheel must be [] (the policy's wheels) or one wheel action (or null) "
-                              f"per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
+            raise ConfigError("env.rewards.hop_ref_wheel must be [] (the policy's wheels) or one wheel action (or "
+                              f"null) per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
         self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
-        self.touch_ground = np.zeros(N)             # m, the ground under the lower wheel's centre at that touch
+        self.touch_ground = np.zeros(N)             # m, the lower of the grounds under the wheels' centres at the touch
         # the reference stand-up that standup_track follows (loaded only while the term weighs something)
         self.standup = StandupReference(cfg["rewards"]["standup_track_ref"], list(cfg["init"]["fallen_states"]),
                                         key="env.rewards.standup_track_ref") \

@@ -417,7 +417,7 @@ def test_riser_distance_and_the_reference_hop_on_a_box_lane():
 def test_hop_reference_zones_and_actions():
     # zones [0.2, 0.1, 0.04] m, knee [1.6, 0.6, 2.2] rad
     d = np.array([0.25, 0.15, 0.07, 0.0, -0.2, np.inf])
-    q = SA.hop_reference(d, [0.2, 0.1, 0.04], [1.6, 0.6, 2.2])
+    q = SA.phase_values(SA.distance_phase(d, [0.2, 0.1, 0.04]), [1.6, 0.6, 2.2])
     assert np.isnan(q[[0, 5]]).all() and q[1:5].tolist() == [1.6, 0.6, 2.2, 2.2]
     # as actions: default knee 1.0 / hip -0.5, 0.25 rad per unit; knee (q - 1) / 0.25, hip (-q / 2 + 0.5) / 0.25
     e = make_env(2, overrides=("env.terrain.mode=stairs", *HOP_REF), lanes=[LANE])
