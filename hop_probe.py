@@ -1,14 +1,14 @@
 """Which contact-cued hop climbs box stairs? A search over the reference hop's parameters (not in the paper).
 
     python hop_probe.py CKPT [--robots 128] [--iterations 12] [--risers 0.12,0.16] [--steps 4] [--wheel-phases 3]
-                             [--lookahead 0.2] [--init FILE] [--seed 0] [--save FILE]
+                             [--lookahead 0.2] [--init FILE] [--command-vx 0.4] [--seed 0] [--save FILE]
 
 The reference hop of env.rewards.hop_ref_cue: contact starts when the leading wheel touches a riser, an event the
 student can sense; crouch, extension and tuck then run on time (hop_ref_times). Played over CKPT's teacher on box
-stairs (hop_check.run_reference_hop: 32 cm treads, `--steps` steps, 0.4 m/s, 0.5 m of run-up, noise on), each
-candidate is one set of the hop's parameters: the knee angle of each phase (hop_ref_knee), the hips' lean
-(hop_ref_lean), the wheels' action (hop_ref_wheel, in the first --wheel-phases phases, the teacher's after them)
-and the two phase times (hop_ref_times). A candidate plays on one robot per riser. Its score is the mean over them
+stairs (hop_check.run_reference_hop: 32 cm treads, `--steps` steps, `--command-vx` 0.4 m/s, 0.5 m of run-up,
+noise on), each candidate is one set of the hop's parameters: the knee angle of each phase (hop_ref_knee), the hips'
+lean (hop_ref_lean), the wheels' action (hop_ref_wheel, in the first --wheel-phases phases, the teacher's after
+them) and the two phase times (hop_ref_times). A candidate plays on one robot per riser. Its score is the mean over them
 of the treads reached, plus half the highest both wheels' bottoms came at once as a share of the riser (up to 1: a
 signal before any tread is reached; one wheel alone rises when a robot tips over), minus 0.5 for a fall.
 
@@ -76,14 +76,15 @@ def per_robot_reference(rows: dict):
     return reference
 
 
-def play(agent, ckpt, cfg_env, params: dict, risers, num_steps: int, seed: int, lookahead: float):
+def play(agent, ckpt, cfg_env, params: dict, risers, num_steps: int, seed: int, lookahead: float,
+         command_vx: float = 0.4):
     """Each parameter row on one robot per riser: (score per row, reached the first tread, fell), the last two
     per robot (row-major: row i on robots i * len(risers) ...)."""
     L = len(risers)
     rows = {k: np.repeat(v, L, 0) for k, v in params.items()}            # robot j plays row j // L, lane j % L
     res = hop_check.run_reference_hop(agent, ckpt, cfg_env, risers, len(rows["knee"]) // L, seed, noise=True,
                                       overrides=SEARCH_OVERRIDES + (f"env.rewards.hop_ref_lookahead={lookahead}",),
-                                      num_steps=num_steps,
+                                      num_steps=num_steps, command_vx=command_vx,
                                       episode_s=3.0 + 1.2 * num_steps, start_x=1.5,
                                       reference=per_robot_reference(rows))
     lift = np.minimum(res["lift"] / res["riser"], 1.0)
@@ -92,7 +93,7 @@ def play(agent, ckpt, cfg_env, params: dict, risers, num_steps: int, seed: int, 
 
 
 def search(loaded: tuple, n: int, iterations: int, risers, num_steps: int, wheel_phases: int, seed: int = 0,
-           lookahead: float = 0.2, init: str = "", log=print) -> dict:
+           lookahead: float = 0.2, init: str = "", command_vx: float = 0.4, log=print) -> dict:
     """The cross-entropy search over the teacher of `loaded` (evaluate.load_agent's cfg, agent, ckpt); returns the
     chosen hop: its overrides, score and replay rates."""
     cfg, agent, ckpt = loaded
@@ -104,7 +105,7 @@ def search(loaded: tuple, n: int, iterations: int, risers, num_steps: int, wheel
     for it in range(iterations):
         x = rng.normal(mu, sd, (n, mu.size))
         score, first, fell = play(agent, ckpt, cfg_env, decode(x, knee_range, wheel_phases), risers, num_steps,
-                                  seed + it, lookahead)
+                                  seed + it, lookahead, command_vx)
         elite = np.argsort(score)[-max(2, int(ELITE * n)):]
         mu, sd = x[elite].mean(0), x[elite].std(0) + 1e-3
         log(f"iteration {it}: best score {score.max():.2f}, elite mean {score[elite].mean():.2f}, reached the first "
@@ -113,7 +114,7 @@ def search(loaded: tuple, n: int, iterations: int, risers, num_steps: int, wheel
     best = None
     for c in candidates:
         p = decode(np.repeat(c[None], REPLAY_ROBOTS, 0), knee_range, wheel_phases)
-        score, first, fell = play(agent, ckpt, cfg_env, p, risers, num_steps, seed + 1000, lookahead)
+        score, first, fell = play(agent, ckpt, cfg_env, p, risers, num_steps, seed + 1000, lookahead, command_vx)
         if best is None or score.mean() > best["score"]:
             best = {"score": float(score.mean()), "reached_first": float(first.mean()), "fell": float(fell.mean()),
                     **{k: [None if np.isnan(v) else round(float(v), 3) for v in p[k][0]] for k in KNOBS}}
@@ -137,6 +138,7 @@ def main(argv=None) -> None:
     p.add_argument("--init", default="", help="start the search from a hop that --save wrote")
     p.add_argument("--lookahead", type=float, default=0.2,
                    help="m, hop_ref_lookahead: a touch's clock also ends once no riser is this close ahead")
+    p.add_argument("--command-vx", type=float, default=0.4, help="m/s, the lanes' forward command")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", default="", help="write the chosen hop here (JSON)")
     a = p.parse_args(argv)
@@ -144,8 +146,8 @@ def main(argv=None) -> None:
         risers = [float(r) for r in a.risers.split(",")]
     except ValueError:
         p.error(f"--risers takes comma-separated heights in m, got {a.risers!r}")
-    if min(a.robots, a.iterations, a.steps) < 1 or min(risers) <= 0 or a.lookahead <= 0:
-        p.error("--robots, --iterations, --steps, --lookahead and every riser must be > 0")
+    if min(a.robots, a.iterations, a.steps) < 1 or min(risers) <= 0 or min(a.lookahead, a.command_vx) <= 0:
+        p.error("--robots, --iterations, --steps, --lookahead, --command-vx and every riser must be > 0")
     from evaluate import EvalError, load_agent
     try:
         loaded = load_agent(a.checkpoint)
@@ -154,7 +156,7 @@ def main(argv=None) -> None:
         p.error(f"--init {a.init}: not a hop that --save wrote ({e})" if a.init and not isinstance(e, EvalError)
                 else str(e))
     best = search(loaded, a.robots, a.iterations, risers, a.steps, a.wheel_phases, a.seed,
-                  a.lookahead, a.init, log=lambda s: print(s, flush=True))
+                  a.lookahead, a.init, a.command_vx, log=lambda s: print(s, flush=True))
     if a.save:
         with open(a.save, "w") as f:
             json.dump({"command": " ".join(["python hop_probe.py", *(sys.argv[1:] if argv is None else argv)]),
