@@ -21,7 +21,9 @@ there.
 """
 import argparse
 import json
+import os
 import sys
+import time
 
 import mujoco
 import numpy as np
@@ -102,6 +104,7 @@ def search(loaded: tuple, n: int, iterations: int, risers, num_steps: int, wheel
     knee_range = tuple(mujoco.MjModel.from_xml_path(ROBOT_XML).joint(JOINT_NAMES[KNEE[0]]).range)
     rng = np.random.default_rng(seed)
     mu, sd = initial_search(init)
+    start = time.time()
     for it in range(iterations):
         x = rng.normal(mu, sd, (n, mu.size))
         score, first, fell = play(agent, ckpt, cfg_env, decode(x, knee_range, wheel_phases), risers, num_steps,
@@ -109,7 +112,8 @@ def search(loaded: tuple, n: int, iterations: int, risers, num_steps: int, wheel
         elite = np.argsort(score)[-max(2, int(ELITE * n)):]
         mu, sd = x[elite].mean(0), x[elite].std(0) + 1e-3
         log(f"iteration {it}: best score {score.max():.2f}, elite mean {score[elite].mean():.2f}, reached the first "
-            f"tread {100 * first.mean():.0f} %, fell {100 * fell.mean():.0f} % of {len(first)} robots")
+            f"tread {100 * first.mean():.0f} %, fell {100 * fell.mean():.0f} % of {len(first)} robots; ETA "
+            f"{(time.time() - start) / (it + 1) * (iterations - it - 1) / 60:.0f} min")
     candidates = np.vstack([mu, x[elite[::-1][:REPLAYS]]])
     best = None
     for c in candidates:
@@ -148,6 +152,8 @@ def main(argv=None) -> None:
         p.error(f"--risers takes comma-separated heights in m, got {a.risers!r}")
     if min(a.robots, a.iterations, a.steps) < 1 or min(risers) <= 0 or min(a.lookahead, a.command_vx) <= 0:
         p.error("--robots, --iterations, --steps, --lookahead, --command-vx and every riser must be > 0")
+    if a.save and not os.path.isdir(os.path.dirname(os.path.abspath(a.save))):
+        p.error(f"--save {a.save}: no such folder")
     from evaluate import EvalError, load_agent
     try:
         loaded = load_agent(a.checkpoint)
