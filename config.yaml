@@ -111,8 +111,6 @@ env:
     hop_ref_lean: [0.0, 0.0, 0.0]     # rad added to the hips' -knee / 2 in the three zones (env.hop_ref_actions)
     hop_ref_wheel: []         # wheel actions of the three phases (x wheel_action_scale rad/s; null: the policy's in that
                               # phase); []: the policy's wheels throughout (hop_probe.py searches them)
-    standup_track_ref: standup_refs.json   # the motions standup_track follows (standup_probe.py --save)
-    standup_track_sigma: 0.5  # rad, width of standup_track's exp(-mean_legs (q - q_ref)^2 / sigma^2)
     hop_ref_sigma: 0.3        # rad, width of stairs_hop_ref's exp(-(q_knee - q_ref)^2 / sigma^2)
     hop_ref_lookahead: 0.2    # m past a wheel's front searched for a riser
     hop_ref_min_rise: 0.03    # m, a terrain rise this high above the ground under the wheel counts as a riser
@@ -123,6 +121,8 @@ env:
                               # reads 0.003-0.013 (1 cm samples of a 1 cm height map), 2 cm before it 0.023
     hop_ref_times: [0.1, 0.25]   # s after the touch where the extension and the tuck begin (the crouch before them);
                               # the tuck lasts until both wheels have landed on the tread (or 1 s)
+    standup_track_ref: standup_refs.json   # the motions standup_track follows (standup_probe.py --save)
+    standup_track_sigma: 0.5  # rad, width of standup_track's exp(-mean_legs (q - q_ref)^2 / sigma^2)
     scales:
       tracking_lin_vel: 7.0
       tracking_ang_vel: 4.0

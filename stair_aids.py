@@ -56,10 +56,11 @@ def phase_actions(phase: np.ndarray, knee, lean, wheel, default_joint_pos: np.nd
     (None, NaN or an empty `wheel`: NaN, the policy's); NaN for abad, and for every joint where phase is -1.
     knee, lean, wheel: one value per phase, or (N, 3) with one triple per robot (hop_probe.py's search)."""
     q = phase_values(phase, knee)
+    hip = -q / 2 + phase_values(phase, lean)
     out = np.full((len(phase), 8), np.nan)
     for k, h in zip(KNEE, HIP):
         out[:, k] = (q - default_joint_pos[k]) / scale
-        out[:, h] = (-q / 2 + phase_values(phase, lean) - default_joint_pos[h]) / scale
+        out[:, h] = (hip - default_joint_pos[h]) / scale
     if np.size(wheel):
         out[:, WHEEL] = phase_values(phase, wheel)[:, None]
     return out
