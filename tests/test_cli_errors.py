@@ -1,5 +1,5 @@
 """Bad input to train.py and evaluate.py: one line naming the problem, exit code 2, before any work, nothing left
-behind; one subprocess per class of bad input."""
+behind. Two cases run as subprocesses (the command line itself), the others call main() in this process."""
 import os
 import subprocess
 import sys
@@ -8,6 +8,11 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+MAINS = {"train.py": train.main, "evaluate.py": evaluate.main}
 TINY = ["--num-envs", "8", "--no-progress", "--schedule", "paper", "--set", "env.sim.nthread=1",
         "--set", "runner.torch_threads=1", "--set", "algorithm.num_steps=4"]
 
@@ -20,8 +25,7 @@ def run(script, *args):
 @pytest.fixture(scope="module")
 def full_ckpt(tmp_path_factory):
     d = str(tmp_path_factory.mktemp("full") / "run")
-    proc = run("train.py", *TINY, "--iterations", "1", "--run-dir", d)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert train.main([*TINY, "--iterations", "1", "--run-dir", d]) == 0
     return os.path.join(d, "checkpoints", "last.pt")
 
 
@@ -55,11 +59,17 @@ def cases(tmp, ckpt):
     ]
 
 
-def test_bad_input_is_one_line_exit_2_and_leaves_nothing(tmp_path, full_ckpt):
+def test_bad_input_is_one_line_exit_2_and_leaves_nothing(tmp_path, full_ckpt, capsys):
     todo = cases(str(tmp_path), full_ckpt)
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        procs = list(pool.map(lambda c: run(c[0], *c[1]), todo))
-    for (script, args, needle), proc in zip(todo, procs):
-        lines = proc.stderr.strip().splitlines()
-        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], (script, args, proc.stderr[-1500:])
+    by_cli = [todo[0], todo[-1]]                                   # one of each script through a real process
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        procs = list(pool.map(lambda c: run(c[0], *c[1]), by_cli))
+    results = [(c, p.returncode, p.stderr) for c, p in zip(by_cli, procs)]
+    capsys.readouterr()
+    for c in todo[1:-1]:
+        code = MAINS[c[0]](list(c[1]))
+        results.append((c, code, capsys.readouterr().err))
+    for (script, args, needle), code, err in results:
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and needle in lines[0], (script, args, err[-1500:])
     assert not os.path.exists(tmp_path / "fresh")                  # no run folder, no output folder

@@ -1,4 +1,6 @@
 """evaluate.py end to end: --quick outputs, export round trip, policy.json against the env, bad input."""
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -19,6 +21,7 @@ import export  # noqa: E402
 import hop_check  # noqa: E402
 import metrics  # noqa: E402
 import report  # noqa: E402
+import train  # noqa: E402
 
 RESULT_KEYS = {"format_version", "checkpoint", "variant", "method", "method_label", "paper_key", "iteration",
                "policy", "robot", "protocol", "success", "table5", "flat", "representation", "recovery", "wall_time_s"}
@@ -26,11 +29,18 @@ CELL_KEYS = {"success", "success_per_run", "fell", "stalled", "left_lane", "e_sm
              "time_to_goal_s", "robots_per_run", "failures_risers_passed"}
 
 
-def _run(args, timeout=300):
-    # one intra-op thread: on a busy 2-core machine torch's thread pool makes tiny networks 4x slower
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                          env=env)
+def _run(args):
+    """train.py's or evaluate.py's main(args[1:]) in this process, its stdout, stderr and exit status as a subprocess
+    would give them (a subprocess costs ~8 s of imports; the command line itself is tested in test_cli_errors.py)."""
+    main = {"train.py": train.main, "evaluate.py": ev.main}[args[0]]
+    out, err = io.StringIO(), io.StringIO()
+    torch.set_num_threads(1)       # on a busy 2-core machine torch's thread pool makes tiny networks 4x slower
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args[1:]))
+        except SystemExit as e:    # argparse's own errors
+            code = e.code
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="module")

@@ -48,6 +48,12 @@ def run(config, *args, schedule="tiny"):
                           env=dict(os.environ, OMP_NUM_THREADS="1"))
 
 
+def run_in_process(config, *args, schedule="tiny") -> int:
+    """train.main in this process: the same run as `run` without a subprocess's ~8 s of imports."""
+    sets = [a for s in TINY for a in ("--set", s)]
+    return train.main(["--config", config, "--schedule", schedule, "--num-envs", "16", "--no-progress", *sets, *args])
+
+
 def rows(run_dir):
     with open(os.path.join(run_dir, "metrics.csv")) as f:
         return list(csv.DictReader(f))
@@ -87,11 +93,9 @@ def test_stages_apply_at_boundaries_and_resume_equals_uninterrupted(tmp_path):
 
     # stopped at the end of b, resumed from stage_b.pt across the boundary into c: the same run
     # (--iterations is the run's own setting, kept on --resume as --set is: the resume raises it again)
-    proc = run(config, "--iterations", "4", "--run-dir", part)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = run(config, "--resume", os.path.join(part, "checkpoints", "stage_b.pt"), "--iterations", "6",
-               "--run-dir", part)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert run_in_process(config, "--iterations", "4", "--run-dir", part) == 0
+    assert run_in_process(config, "--resume", os.path.join(part, "checkpoints", "stage_b.pt"), "--iterations", "6",
+                          "--run-dir", part) == 0
     assert same_weights(load(full, "last.pt"), load(part, "last.pt"))
     strip = lambda rs: [{k: v for k, v in r.items() if k not in TIMING} for r in rs]  # noqa: E731
     assert strip(rows(full)) == strip(rows(part))
@@ -102,8 +106,7 @@ def test_stages_apply_at_boundaries_and_resume_equals_uninterrupted(tmp_path):
     ck3 = os.path.join(mid, "checkpoints", "ckpt_000003.pt")
     with open(os.path.join(part, "checkpoints", "ckpt_000003.pt"), "rb") as src, open(ck3, "wb") as dst:
         dst.write(src.read())
-    proc = run(config, "--resume", ck3, "--iterations", "6", "--run-dir", mid)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert run_in_process(config, "--resume", ck3, "--iterations", "6", "--run-dir", mid) == 0
     assert same_weights(load(full, "last.pt"), load(mid, "last.pt"))
 
 

@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -52,11 +51,13 @@ def main_in_process(*args):
 
 def test_every_variant_trains_and_resumes(tmp_path):
     dirs = {tuple(v): str(tmp_path / "_".join(a.strip("-").replace("=", "-") for a in v)) for v in VARIANTS}
-    with ThreadPoolExecutor(max_workers=3) as pool:                  # 3 single-threaded runs on 2 cores
-        procs = list(pool.map(lambda v: run(*v, "--iterations", "2", "--run-dir", dirs[tuple(v)]), VARIANTS))
-    for variant, proc in zip(VARIANTS, procs):
-        assert proc.returncode == 0, f"{variant}: {proc.stderr[-2000:]}"
+    # The first variant through the command line, the others in this process (a subprocess costs ~8 s of imports)
+    first = run(*VARIANTS[0], "--iterations", "2", "--run-dir", dirs[tuple(VARIANTS[0])])
+    assert first.returncode == 0, first.stderr[-2000:]
+    for variant in VARIANTS:
         d = dirs[tuple(variant)]
+        if variant is not VARIANTS[0]:
+            assert main_in_process(*variant, "--iterations", "2", "--run-dir", d) == 0, variant
         assert torch.load(os.path.join(d, "checkpoints", "last.pt"), weights_only=True)["iteration"] == 2
         assert main_in_process("--resume", os.path.join(d, "checkpoints", "last.pt"), "--iterations", "3",
                                "--run-dir", d) == 0, variant
@@ -79,12 +80,10 @@ def test_every_variant_trains_and_resumes(tmp_path):
 
 def test_resume_matches_uninterrupted_run(tmp_path):
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        full, half = pool.map(lambda x: run(*x), [["--iterations", "4", "--run-dir", a],
-                                                  ["--iterations", "2", "--run-dir", b]])
-    assert full.returncode == 0 and half.returncode == 0, full.stderr[-2000:] + half.stderr[-2000:]
-    rest = run("--resume", os.path.join(b, "checkpoints", "last.pt"), "--iterations", "4", "--run-dir", b)
-    assert rest.returncode == 0, rest.stderr[-2000:]
+    assert main_in_process("--iterations", "4", "--run-dir", a) == 0
+    assert main_in_process("--iterations", "2", "--run-dir", b) == 0
+    assert main_in_process("--resume", os.path.join(b, "checkpoints", "last.pt"), "--iterations", "4",
+                           "--run-dir", b) == 0
     ca = torch.load(os.path.join(a, "checkpoints", "last.pt"), weights_only=True)
     cb = torch.load(os.path.join(b, "checkpoints", "last.pt"), weights_only=True)
     assert ca["iteration"] == cb["iteration"] == 4
