@@ -71,7 +71,7 @@ BOUNDS = {
                                   "terrain.stairs.flat_field_size", "terrain.stairs.lane_width")},
     **{f"env.{k}": _NONNEG for k in ("sim.nthread", "observation.noise.level", "commands.heading_gain",
                                      "termination.stall_time_s", "terrain.stairs.flat_field_columns",
-                                     "termination.down_time_s", "init.fallen_offset")},
+                                     "termination.down_time_s", "init.fallen_offset", "rewards.hop_ref_brake_s")},
     "env.init.fallen_prob": _UNIT,
     **{f"env.{k}": _ONE_UP for k in ("sim.decimation", "observation.history_len", "terrain.num_levels")},
     **{f"policy.{k}": _POS for k in ("init_std", "obs_clip")},
@@ -217,6 +217,8 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_touch": CURRENT,     # unused with the distance cue
     "env.rewards.hop_ref_times": CURRENT,
     "env.rewards.hop_ref_wheel": [],          # the policy drove the wheels under the reference hop
+    "env.rewards.hop_ref_brake_s": 0.0,       # no brake after a contact hop's landing
+    "env.rewards.hop_ref_brake_wheel": CURRENT,
     "env.rewards.scales.standup_track": 0.0,  # no stand-up tracking reward
     "env.rewards.standup_track_ref": CURRENT,     # unused when the term weighs 0
     "env.rewards.standup_track_sigma": CURRENT,

@@ -121,6 +121,8 @@ env:
                               # reads 0.003-0.013 (1 cm samples of a 1 cm height map), 2 cm before it 0.023
     hop_ref_times: [0.1, 0.25]   # s after the touch where the extension and the tuck begin (the crouch before them);
                               # the tuck lasts until both wheels have landed on the tread (or 1 s)
+    hop_ref_brake_s: 0.0      # s after a contact hop's landing that the wheels brake (hop_ref_brake_wheel); 0 = none
+    hop_ref_brake_wheel: 0.0  # wheel action while braking (x wheel_action_scale rad/s); the legs stay the policy's
     standup_track_ref: standup_refs.json   # the motions standup_track follows (standup_probe.py --save)
     standup_track_sigma: 0.5  # rad, width of standup_track's exp(-mean_legs (q - q_ref)^2 / sigma^2)
     scales:

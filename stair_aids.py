@@ -70,7 +70,8 @@ class StairAids:
     """The stair aids of one WheelLeggedEnv, reading the env's state; per-robot state of their own below."""
 
     # checkpoint state (env.state_dict); absent from checkpoints older than the aids: each keeps its reset value
-    STATE_ARRAYS = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "touch_ground")
+    STATE_ARRAYS = ("wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "touch_ground",
+                    "since_landing")
 
     def __init__(self, env):
         self.env = env
@@ -102,6 +103,7 @@ class StairAids:
                               f"null) per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
         self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
         self.touch_ground = np.zeros(N)             # m, the lower of the grounds under the wheels' centres at the touch
+        self.since_landing = np.full(N, np.nan)     # s since the contact hop landed (its brake, hop_ref_brake_s), NaN: none
         # the reference stand-up that standup_track follows (loaded only while the term weighs something)
         self.standup = StandupReference(cfg["rewards"]["standup_track_ref"], list(cfg["init"]["fallen_states"]),
                                         key="env.rewards.standup_track_ref") \
@@ -117,6 +119,7 @@ class StairAids:
         self.stall_anchor[ids] = env.base_pos[ids, :2]     # the spawn point
         self.stall_timer[ids] = 0.0
         self.since_touch[ids] = np.nan
+        self.since_landing[ids] = np.nan
         if self.climb_on:
             self.climb_best[ids] = self._ground_under_wheels(ids)
 
@@ -210,29 +213,37 @@ class StairAids:
     # ------------------------------------------------------------------------------------------
     def hop_ref_actions(self) -> np.ndarray:
         """(N, 8) actions of the reference hop (rewards.hop_ref_*) where the stepping aids are on: phase_actions at
-        the leading wheel's phase (a symmetric hop), the wheels at hop_ref_wheel where it is set; NaN elsewhere,
+        the leading wheel's phase (a symmetric hop), the wheels at hop_ref_wheel where it is set; after a contact
+        hop's landing, for hop_ref_brake_s, the wheels at hop_ref_brake_wheel (the legs the policy's); NaN elsewhere,
         and always for abad."""
         env = self.env
         r = env.cfg["rewards"]
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
-        phase = np.where(self._stepping_aid_on(), self._hop_phase(d), -1)
-        return phase_actions(phase, r["hop_ref_knee"], r["hop_ref_lean"], r["hop_ref_wheel"], env.default_joint_pos,
-                             env.cfg["control"]["leg_action_scale"])
+        on = self._stepping_aid_on()
+        phase = np.where(on, self._hop_phase(d), -1)
+        out = phase_actions(phase, r["hop_ref_knee"], r["hop_ref_lean"], r["hop_ref_wheel"], env.default_joint_pos,
+                            env.cfg["control"]["leg_action_scale"])
+        braking = on & (phase < 0) & np.isfinite(self.since_landing)
+        out[braking[:, None] & np.isin(np.arange(8), WHEEL)[None]] = r["hop_ref_brake_wheel"]
+        return out
 
     def _update_touch(self):
         """Contact cue: the time since the leading wheel's front touched a riser (within hop_ref_touch of its face),
         the clock of the hop's phases. It ends once both wheels' centres stand hop_ref_min_rise above the ground of
         the touch (the hop has landed on the tread, where the next riser may already be within the lookahead), when
-        no riser is within the lookahead any more (the robot backed off, or passed it), or 1 s into the tuck."""
+        no riser is within the lookahead any more (the robot backed off, or passed it), or 1 s into the tuck.
+        A landing starts the brake's clock (since_landing), which runs hop_ref_brake_s or until the next touch."""
         r, dt = self.env.cfg["rewards"], self.env.dt
         d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
         ground = self._ground_under_wheels()
         touch = np.isnan(self.since_touch) & (d <= r["hop_ref_touch"])
         self.touch_ground = np.where(touch, ground, self.touch_ground)
         t = np.where(np.isnan(self.since_touch), np.where(touch, 0.0, np.nan), self.since_touch + dt)
-        landed = ground > self.touch_ground + r["hop_ref_min_rise"]
+        landed = np.isfinite(t) & (ground > self.touch_ground + r["hop_ref_min_rise"])
         over = ~np.isfinite(d) | landed | (t > r["hop_ref_times"][1] + 1.0)
         self.since_touch = np.where(over, np.nan, t)
+        brake = np.where(landed, 0.0, self.since_landing + dt)
+        self.since_landing = np.where(touch | ~(brake < r["hop_ref_brake_s"]), np.nan, brake)
 
     def _hop_phase(self, d: np.ndarray) -> np.ndarray:
         """The reference hop's phase (-1 none, 0 crouch, 1 extension, 2 tuck) of the robots (d (N,)) or wheels

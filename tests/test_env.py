@@ -624,18 +624,20 @@ def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_fl
     """hop_ref_cue contact: robot 0 is moved toward its lane's first riser, the leading wheel's front 10, 5, 2 cm from
     its face, then touching it, at last onto the tread; robot 1 the same on the flat field. The clock starts at the touch, the phases follow
     hop_ref_times (crouch, extension at 0.09 s, tuck at 0.25 s) with hop_ref_wheel's wheel actions, and the flat
-    field's robot never hops. hop_probe.py's per-robot hop with the same values gives the same actions."""
+    field's robot never hops. After the landing the wheels brake (hop_ref_brake_wheel) for hop_ref_brake_s, the legs
+    the policy's. hop_probe.py's per-robot hop with the same values gives the same actions."""
     import hop_probe
     over = ("env.terrain.mode=stairs", "env.terrain.stairs.flat_field_columns=1", "env.init.fallen_prob=0.0",
             "env.randomization.enabled=false", "env.rewards.hop_ref_cue=contact", "env.rewards.hop_ref_times=[0.09,0.25]",
-            "env.rewards.hop_ref_wheel=[-0.3,0.8,0.1]", *HOP_REF)
+            "env.rewards.hop_ref_wheel=[-0.3,0.8,0.1]", "env.rewards.hop_ref_brake_s=0.09",
+            "env.rewards.hop_ref_brake_wheel=0.2", *HOP_REF)
     e = make_env(2, overrides=over, lanes=[LANE])
     e.reset()
     e.commands[:, 0] = 0.5
     riser = e.terrain.lane_start_x[0]
     seen, knees, wheels = [], [], []
     rows = {"knee": np.tile([1.6, 0.6, 2.2], (2, 1)), "lean": np.zeros((2, 3)), "wheel": np.tile([-0.3, 0.8, 0.1], (2, 1)),
-            "times": np.tile([0.09, 0.25], (2, 1))}
+            "times": np.tile([0.09, 0.25], (2, 1)), "brake": np.tile([0.09, 0.2], (2, 1))}
     probe = hop_probe.per_robot_reference(rows)
     for gap in (0.10, 0.05, 0.02) + (0.0,) * 16:
         e._qpos[:, 0] = e._qpos[:, 0] - e.wheel_pos_w[:, :, 0].max(1) + riser - e.wheel_radius - gap
@@ -655,14 +657,21 @@ def test_the_contact_cue_fires_when_a_wheel_meets_the_riser_not_before_nor_on_fl
     assert np.isnan(wheels[:3]).all() and np.isnan(wheels[:, 1]).all()
     assert (wheels[3:8, 0] == -0.3).all() and (wheels[8:16, 0] == 0.8).all() and (wheels[16:, 0] == 0.1).all()
     # landed: both wheels' centres 5 cm onto the first tread; the next riser (0.32 m on) is within the 0.2 m
-    # lookahead of the wheels' fronts, but the hop is over
+    # lookahead of the wheels' fronts, but the hop is over; the brake holds the wheels at 0.2 for 0.09 s (5 steps)
     e._qpos[:, 0] += e.wheel_radius + 0.05
     e._qpos[0, 2] += LANE["riser"]
     e.batch.forward()
     e._refresh_state()
     assert np.isfinite(e.aids.riser_distance(0.2, 0.03)[0]).all()
-    e.aids.after_physics()
-    assert np.isnan(e.aids.since_touch).all() and np.isnan(e.hop_ref_actions()).all()
+    braked = []
+    for _ in range(6):
+        e.aids.after_physics()
+        assert np.isnan(e.aids.since_touch).all()
+        a = e.hop_ref_actions()
+        np.testing.assert_array_equal(probe(e), a)
+        assert np.isnan(np.delete(a, [3, 7], axis=1)).all() and np.isnan(a[1]).all()
+        braked.append(a[0, [3, 7]].tolist())
+    assert braked[:5] == [[0.2, 0.2]] * 5 and np.isnan(braked[5]).all()
     with pytest.raises(C.ConfigError, match="hop_ref_cue"):
         make_env(1, overrides=("env.rewards.hop_ref_cue=sound",))
     with pytest.raises(C.ConfigError, match=r"hop_ref_wheel must be \[\] .* got \[0.1, 0.2\]"):
@@ -683,8 +692,13 @@ def test_hop_probe_starts_from_a_saved_hop_and_decodes_it_back(tmp_path):
     assert p["times"][0] == pytest.approx(saved["times"])
     assert hop_probe.decode(mu[None], (0.0, 2.6), wheel_phases=0)["wheel"].shape == (1, 0)
     assert hop_probe.decode(mu[None], (0.0, 2.6), wheel_phases=2)["knee"][0, 1] == 0.0      # clipped to the range
+    assert hop_probe.decode(mu[None], (0.0, 2.6), wheel_phases=2)["brake"][0, 0] == 0.0      # no brake searched
     mu0, sd0 = hop_probe.initial_search("")
     assert mu0[:6].tolist() == [1.6, 0.6, 2.2, 0.0, 0.0, 0.5] and (sd == sd0 / 2).all()
+    # a saved brake comes back with --brake
+    (tmp_path / "brake.json").write_text(json.dumps({**saved, "brake": [0.3, 0.1]}))
+    mu, _ = hop_probe.initial_search(str(tmp_path / "brake.json"))
+    assert hop_probe.decode(mu[None], (0.0, 2.6), 2, brake=True)["brake"][0].tolist() == [0.3, 0.1]
 
 
 # -- §IV-A's fallen starts and recoverable falls -----------------------------------------------
