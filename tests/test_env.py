@@ -233,7 +233,8 @@ def test_state_dict_keys_are_the_checkpoint_format():
         "episode_step", "command_timer", "heading_cmd", "episode_sums", "commanded_distance", "obs_history",
         "friction", "restitution", "added_mass", "com_offset", "motor_strength", "kp_factor", "kd_factor",
         "terrain_level", "env_origins", "_expected_time", "down_steps", "start_state", "stood_up",
-        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "touch_ground", "sim", "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
+        "wheel_air_time", "stall_anchor", "stall_timer", "climb_best", "since_touch", "touch_ground", "since_landing", "sim",
+            "terrain_checksum", "rng", "noise_rng", "last_obs", "num_envs"]
     state["stall_timer"][:] = 0.5               # state_dict holds copies
     e.load_state_dict(state)
     assert e.stall_timer.tolist() == [0.5, 0.5]
@@ -804,6 +805,25 @@ def test_lying_still_pays_less_than_standing_still_under_any_command():
         total = sum(per_s.values())
         assert total[0] < total[1] - 9.0, (vx, wz)          # at least 9 of the 10 per s that lying costs
         assert per_s["orientation"][0] == pytest.approx(-10.0, abs=1e-6)
+
+
+def test_the_tracking_gate_pays_a_lying_robot_no_tracking_and_a_standing_one_all():
+    """env.rewards.tracking_upright_gate (not in the paper): the tracking kernels times max(0, -g_z). On its side
+    (g = (0, 1, 0)) a robot held still under a stand-still command gets exp(0) = 1 of each kernel ungated, 0 gated;
+    one upright at home (g_z = -1) gets the same 1 either way."""
+    for gate, lying in ((False, 1.0), (True, 0.0)):
+        e = make_env(2, overrides=(*FLAT, *FALLEN, "env.init.fallen_states=[left]",
+                                   f"env.rewards.tracking_upright_gate={str(gate).lower()}"))
+        e.reset()
+        e._qpos[1] = e.qpos_home
+        e._qpos[1, :2] = e.base_pos[1, :2]
+        e._qvel[:] = 0.0
+        e.batch.forward()
+        e._refresh_state()
+        e.commands[:] = 0.0
+        assert e.projected_gravity[0] == pytest.approx([0.0, 1.0, 0.0], abs=1e-6)
+        for term in (e._reward_tracking_lin_vel, e._reward_tracking_ang_vel):
+            assert term() == pytest.approx([lying, 1.0], abs=1e-6), gate
 
 
 def test_the_stall_rule_leaves_the_flat_field_and_a_lying_robot_alone():
