@@ -589,3 +589,29 @@ def test_quick_of_the_shipped_climber_shows_it_climbing(tmp_path):
     cell = next(c for c in res["success"]["grid"] if c["tread"] == 0.32 and c["riser"] == 0.12)
     assert cell["success"]["mean"] > 0 and cell["robots_per_run"] == 16
     assert "quick (n = 16 robots per cell, 1 run)" in (tmp_path / "tables.md").read_text()
+
+
+def test_standup_returns_prices_lying_in_the_default_pose(capsys):
+    """standup_returns.py: a robot lying on its side in the default pose (no offset, commands 0) pays the orientation
+    penalty in full, -10 per s x |g_xy| = 1 x 5 s = -50, and tracks the zero command: at most the two kernels' weights
+    (7 + 4 per s) x 5 s = 55, at least two thirds of it (it settles as it lands); with the tracking gate (x -g_z, about
+    0 on its side) it gets almost none; the reference stand-up gets it upright."""
+    import recovery
+    import standup_returns
+    from standup_ref import StandupReference
+    cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm.pt"))
+    ref = StandupReference(cfg["algorithm"]["standup_ref"], ["front", "back", "left", "right"])
+    w = cfg["env"]["rewards"]["scales"]
+    for gate in (False, True):
+        scene = recovery.recovery_env_cfg(cfg["env"], "left", overrides=[
+            "env.sim.nthread=1", "env.init.fallen_offset=0.0", f"env.rewards.tracking_upright_gate={str(gate).lower()}"])
+        r = standup_returns.play(cfg, agent, ckpt, scene, 2, ref, "default pose", 2, 0)
+        assert r["terms"]["orientation"] == pytest.approx(5.0 * w["orientation"], rel=0.02)
+        tracking = r["terms"]["tracking_lin_vel"] + r["terms"]["tracking_ang_vel"]
+        full = 5.0 * (w["tracking_lin_vel"] + w["tracking_ang_vel"])
+        assert (0.0 <= tracking < 0.05 * full) if gate else (2 / 3 * full < tracking <= full), (gate, tracking)
+        assert r["upright"] == 0.0
+    assert standup_returns.play(cfg, agent, ckpt, scene, 2, ref, "reference", 2, 0)["upright"] > 0.0
+    with pytest.raises(SystemExit) as e:
+        standup_returns.main([os.path.join(ROOT, "checkpoints", "dynawm.pt"), "--set", "env.no_such_key=1"])
+    assert e.value.code == 2 and "unknown config key 'env.no_such_key'" in capsys.readouterr().err
