@@ -218,7 +218,7 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_times": CURRENT,
     "env.rewards.hop_ref_wheel": [],          # the policy drove the wheels under the reference hop
     "env.rewards.hop_ref_brake_s": 0.0,       # no brake after a contact hop's landing
-    "env.rewards.tracking_upright_gate": False,   # the tracking terms paid lying down too
+    "env.rewards.upright_gate": "none",       # every term paid lying down too
     "env.rewards.hop_ref_brake_wheel": CURRENT,
     "env.rewards.scales.standup_track": 0.0,  # no stand-up tracking reward
     "env.rewards.standup_track_ref": CURRENT,     # unused when the term weighs 0

@@ -99,8 +99,8 @@ env:
     nominal_restitution: 0.0  # used when randomization is off (critically damped contact)
   rewards:                    # Table III; each term is weight x value x dt (dt = 0.02 s policy step)
     tracking_coef: 8.3        # 1/(m/s)^2 in exp(-8.3 ||v - v_cmd||^2)
-    tracking_upright_gate: false   # not in the paper: the tracking terms x max(0, -g_z), none for a robot lying down
-                              # (lying still otherwise tracks a stand-still command: docs/experiments.md#lying-pays)
+    upright_gate: none        # not in the paper (none): tracking | all (every term but orientation) paid x max(0, -g_z),
+                              # nothing to a robot lying down (lying otherwise pays: docs/experiments.md#lying-pays)
     feet_distance_target: 0.28   # m
     hip_rate_threshold: 0.05  # rad
     air_time_min: 0.15        # s, stairs_air_time pays flight beyond this per touchdown

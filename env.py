@@ -200,6 +200,13 @@ class WheelLeggedEnv(TableIIIRewards):
         self.reward_terms = [n for n, w in self.reward_scales.items() if w != 0.0]
         self._reward_fns = [fns[n] for n in self.reward_terms]
         self.episode_sums = np.zeros((N, len(self.reward_terms)))
+        # not in the paper (none): the terms paid x max(0, -g_z), nothing to a robot lying down; lying still under a
+        # stand-still command otherwise tracks it perfectly and earns more than getting up (docs/experiments.md#lying-pays)
+        gate = cfg["rewards"]["upright_gate"]
+        if gate not in ("none", "tracking", "all"):
+            raise ConfigError(f"env.rewards.upright_gate must be none, tracking or all, got {gate!r}")
+        self._upright_gated = np.array([gate == "all" and n != "orientation" or gate == "tracking" and
+                                        n.startswith("tracking_") for n in self.reward_terms], bool)
 
     @staticmethod
     def _size(layout):
@@ -264,6 +271,8 @@ class WheelLeggedEnv(TableIIIRewards):
 
         # rewards: each term times its weight and dt (reward per policy step = weighted rate x dt)
         terms = np.stack([fn() for fn in self._reward_fns], 1)
+        if self._upright_gated.any():    # env.rewards.upright_gate, not in the paper
+            terms[:, self._upright_gated] *= np.maximum(0.0, -self.projected_gravity[:, 2:3])
         terms = np.nan_to_num(terms) * np.array([self.reward_scales[n] for n in self.reward_terms]) * self.dt
         terms[unstable] = 0.0
         reward = terms.sum(1)

@@ -16,20 +16,10 @@ class TableIIIRewards:
         # v_xy in the base frame against (v_x^cmd, 0): a wheeled biped cannot strafe, so the lateral
         # command of Table IV's v_xy is fixed at 0 and lateral slip is penalized by this term.
         err = np.square(self.base_lin_vel[:, 0] - self.commands[:, 0]) + np.square(self.base_lin_vel[:, 1])
-        return np.exp(-self.cfg["rewards"]["tracking_coef"] * err) * self._tracking_gate()
+        return np.exp(-self.cfg["rewards"]["tracking_coef"] * err)
 
     def _reward_tracking_ang_vel(self):
-        err = np.square(self.base_ang_vel[:, 2] - self.commands[:, 1])
-        return np.exp(-self.cfg["rewards"]["tracking_coef"] * err) * self._tracking_gate()
-
-    def _tracking_gate(self):
-        """Not in the paper (env.rewards.tracking_upright_gate, off = 1): the tracking terms times cos(tilt),
-        max(0, -g_z), 0 for a robot lying in any of the fallen states. Ungated, a robot lying still under a
-        stand-still command tracks it perfectly, and lying in the default pose earns more than getting up
-        (docs/experiments.md#lying-pays)."""
-        if not self.cfg["rewards"]["tracking_upright_gate"]:
-            return 1.0
-        return np.maximum(0.0, -self.projected_gravity[:, 2])
+        return np.exp(-self.cfg["rewards"]["tracking_coef"] * np.square(self.base_ang_vel[:, 2] - self.commands[:, 1]))
 
     def _reward_orientation(self):
         return np.linalg.norm(self.projected_gravity[:, :2], axis=1)     # ||g_xy||_2, not squared (Table III)

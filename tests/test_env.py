@@ -807,23 +807,35 @@ def test_lying_still_pays_less_than_standing_still_under_any_command():
         assert per_s["orientation"][0] == pytest.approx(-10.0, abs=1e-6)
 
 
-def test_the_tracking_gate_pays_a_lying_robot_no_tracking_and_a_standing_one_all():
-    """env.rewards.tracking_upright_gate (not in the paper): the tracking kernels times max(0, -g_z). On its side
-    (g = (0, 1, 0)) a robot held still under a stand-still command gets exp(0) = 1 of each kernel ungated, 0 gated;
-    one upright at home (g_z = -1) gets the same 1 either way."""
-    for gate, lying in ((False, 1.0), (True, 0.0)):
-        e = make_env(2, overrides=(*FLAT, *FALLEN, "env.init.fallen_states=[left]",
-                                   f"env.rewards.tracking_upright_gate={str(gate).lower()}"))
+def test_the_upright_gate_pays_a_lying_robot_only_what_it_gates_off():
+    """env.rewards.upright_gate (not in the paper): the gated terms times max(0, -g_z). One step of a robot on its
+    side (g = (0, 1, 0), about 0 to pay) and one upright at home (g_z = -1, all of it), both at rest under a
+    stand-still command, the same physics under each gate. Lying, `tracking` pays its two kernels (ungated at least
+    half of 7 + 4 per s x 0.02 s: the robot settles as it lands) times the factor, `all` every term but
+    orientation, which stays -10 x |g_xy| x 0.02 s, about -0.2; the upright robot is paid the same under every gate."""
+    sums = {}
+    for gate in ("none", "tracking", "all"):
+        e = make_env(2, overrides=(*FLAT, *FALLEN, "env.init.fallen_states=[left]", f"env.rewards.upright_gate={gate}"))
         e.reset()
         e._qpos[1] = e.qpos_home
         e._qpos[1, :2] = e.base_pos[1, :2]
         e._qvel[:] = 0.0
         e.batch.forward()
         e._refresh_state()
+        assert e.projected_gravity[0] == pytest.approx([0.0, 1.0, 0.0], abs=0.02)
         e.commands[:] = 0.0
-        assert e.projected_gravity[0] == pytest.approx([0.0, 1.0, 0.0], abs=1e-6)
-        for term in (e._reward_tracking_lin_vel, e._reward_tracking_ang_vel):
-            assert term() == pytest.approx([lying, 1.0], abs=1e-6), gate
+        e.step(np.zeros((2, 8)))
+        sums[gate] = dict(zip(e.reward_terms, e.episode_sums.T))
+        factor = np.maximum(0.0, -e.projected_gravity[:, 2])
+    assert factor[0] < 0.05 and factor[1] > 0.999
+    none, tracking, every = sums["none"], sums["tracking"], sums["all"]
+    assert none["tracking_lin_vel"][0] > 0.5 * 7.0 * 0.02 and none["tracking_ang_vel"][0] > 0.5 * 4.0 * 0.02
+    for name in none:
+        for gated, off in ((tracking, name.startswith("tracking_")), (every, name != "orientation")):
+            assert gated[name] == pytest.approx(none[name] * np.where(off, factor, 1.0), rel=1e-9, abs=1e-12), name
+    assert every["orientation"][0] == pytest.approx(-0.2, rel=0.05)
+    with pytest.raises(C.ConfigError, match="upright_gate must be none, tracking or all, got 'some'"):
+        make_env(1, overrides=("env.rewards.upright_gate=some",))
 
 
 def test_the_stall_rule_leaves_the_flat_field_and_a_lying_robot_alone():

@@ -602,14 +602,14 @@ def test_standup_returns_prices_lying_in_the_default_pose(capsys):
     cfg, agent, ckpt = ev.load_agent(os.path.join(ROOT, "checkpoints", "dynawm.pt"))
     ref = StandupReference(cfg["algorithm"]["standup_ref"], ["front", "back", "left", "right"])
     w = cfg["env"]["rewards"]["scales"]
-    for gate in (False, True):
+    for gate in ("none", "tracking"):
         scene = recovery.recovery_env_cfg(cfg["env"], "left", overrides=[
-            "env.sim.nthread=1", "env.init.fallen_offset=0.0", f"env.rewards.tracking_upright_gate={str(gate).lower()}"])
+            "env.sim.nthread=1", "env.init.fallen_offset=0.0", f"env.rewards.upright_gate={gate}"])
         r = standup_returns.play(cfg, agent, ckpt, scene, 2, ref, "default pose", 2, 0)
         assert r["terms"]["orientation"] == pytest.approx(5.0 * w["orientation"], rel=0.02)
         tracking = r["terms"]["tracking_lin_vel"] + r["terms"]["tracking_ang_vel"]
         full = 5.0 * (w["tracking_lin_vel"] + w["tracking_ang_vel"])
-        assert (0.0 <= tracking < 0.05 * full) if gate else (2 / 3 * full < tracking <= full), (gate, tracking)
+        assert (0.0 <= tracking < 0.05 * full) if gate == "tracking" else (2 / 3 * full < tracking <= full), tracking
         assert r["upright"] == 0.0
     assert standup_returns.play(cfg, agent, ckpt, scene, 2, ref, "reference", 2, 0)["upright"] > 0.0
     with pytest.raises(SystemExit) as e:
