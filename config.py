@@ -58,7 +58,7 @@ BOUNDS = {
                                          "standup_mix", "standup_mix_gate", "standup_bc_tilt")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
-                                           "standup_bc_coef", "standup_blend_s",
+                                           "standup_bc_coef", "standup_blend_s", "standup_noise_hold_s",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
                                            "lr_hop_bc")},
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
@@ -231,6 +231,7 @@ LEGACY_VALUES = {
     "algorithm.standup_mix_gate": 0.0,
     "algorithm.standup_bc_tilt": 0.0,
     "algorithm.standup_blend_s": 0.0,
+    "algorithm.standup_noise_hold_s": 0.0,    # i.i.d. exploration noise per step
 }
 
 

@@ -427,7 +427,7 @@ class DynaWM:
         for t in range(T):
             o_n, s_n, h_n = self._inputs(obs, update_stats=True)
             mean = self._act_mean(o_n, s_n, h_n)
-            action = mean + log_std.exp() * torch.randn_like(mean)
+            action = mean + log_std.exp() * self.aids.exploration_noise(env, mean, t)   # idle: i.i.d. N(0, 1)
             buf.obs[t], buf.mean[t], buf.actions[t] = o_n, mean, action
             buf.log_prob[t] = gaussian_log_prob(action, mean, log_std)
             buf.values[t] = ag.value(s_n, h_n)

@@ -410,6 +410,26 @@ class HopAids:
         self.imitates = bool(alg["hop_bc_coef"])
         self.imitates_standup = bool(alg["standup_bc_coef"])
         self.standup = None                                      # (fallen states, StandupReference), when played
+        self._held_eps, self._held_age = None, None              # exploration_noise's, per rollout
+
+    def exploration_noise(self, env, like: torch.Tensor, t: int) -> torch.Tensor:
+        """ε of the rollout's action sample a = μ + σ·ε at step t: i.i.d. N(0, 1) per step (the paper). With
+        algorithm.standup_noise_hold_s > 0 a robot that is down (env.down) keeps its ε for that long before a new
+        draw, so that its exploration holds coordinated targets, as a stand-up needs and per-step noise filtered by
+        the PD law does not give (docs/experiments.md#getting-up). Drawn afresh at each rollout's start, so a
+        resume continues exactly; PPO's log-probability stays the Gaussian's of the action taken."""
+        import torch
+        eps = torch.randn_like(like)
+        hold = int(round(self.alg["standup_noise_hold_s"] / env.dt))
+        if hold <= 1:
+            return eps
+        if t == 0 or self._held_eps is None:
+            self._held_eps, self._held_age = eps.clone(), np.zeros(len(eps), np.int64)
+        redraw = ~env.down | (self._held_age >= hold)
+        r = torch.from_numpy(redraw).to(eps.device)
+        self._held_eps[r] = eps[r]
+        self._held_age = np.where(redraw, 1, self._held_age + 1)
+        return self._held_eps.clone()
 
     def imitation_params(self, ppo_params: list) -> list:
         """The imitation step's networks: the PPO step's, or with hop_bc_actor_only the actor θ and std alone, so

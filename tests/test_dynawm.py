@@ -656,3 +656,26 @@ def test_the_temporal_student_encoder_reads_time_in_order_and_trains():
         D.Agent(cfg, 30, 40, 20, 8)
     with pytest.raises(ValueError, match="expected mlp or tcn"):
         D.Agent(CFG.load_config(None, ["policy.student_encoder_type=gru"]), 30, 40, 50, 8)
+
+
+def test_a_robot_that_is_down_holds_its_exploration_noise_for_standup_noise_hold_s():
+    """algorithm.standup_noise_hold_s 0.1 at dt 0.02: robot 0, down throughout, draws its ε = (a - μ) / σ every 5
+    steps and holds it between; robot 4, upright, draws at every step; with 0 (the paper) robot 0 draws at every step
+    too. A new rollout draws afresh."""
+    class DownEnv(FakeEnv):
+        dt = 0.02
+        down = np.array([True] + [False] * 7)
+
+    for hold, blocks in ((0.1, True), (0.0, False)):
+        cfg, ag, tr = make(8, f"algorithm.standup_noise_hold_s={hold}", "algorithm.num_steps=12")
+        env = DownEnv()
+        buf, _ = tr.collect(env, env.reset())
+        eps = ((buf.actions - buf.mean) / buf.log_std.exp()).numpy()          # (T, N, A)
+        same = np.all(np.isclose(eps[1:], eps[:-1]), axis=2)                   # (T - 1, N): ε kept from the step before
+        want = np.array([t % 5 != 0 for t in range(1, 12)]) if blocks else np.zeros(11, bool)
+        assert same[:, 0].tolist() == want.tolist(), hold
+        assert not same[:, 4].any()
+        if blocks:
+            first = eps[0, 0].copy()
+            buf, _ = tr.collect(env, env.reset())
+            assert not np.allclose(((buf.actions - buf.mean) / buf.log_std.exp()).numpy()[0, 0], first)
