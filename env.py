@@ -201,7 +201,7 @@ class WheelLeggedEnv(TableIIIRewards):
         self._reward_fns = [fns[n] for n in self.reward_terms]
         self.episode_sums = np.zeros((N, len(self.reward_terms)))
         # not in the paper (none): the terms paid x max(0, -g_z), nothing to a robot lying down; lying still under a
-        # stand-still command otherwise tracks it perfectly and earns more than getting up (docs/experiments.md#lying-pays)
+        # stand-still command otherwise tracks it and earns more than getting up (docs/experiments.md#lying-pays)
         gate = cfg["rewards"]["upright_gate"]
         if gate not in ("none", "tracking", "all"):
             raise ConfigError(f"env.rewards.upright_gate must be none, tracking or all, got {gate!r}")

@@ -9,9 +9,10 @@ stairs (hop_check.run_reference_hop: 32 cm treads, `--steps` steps, `--command-v
 noise on), each candidate is one set of the hop's parameters: the knee angle of each phase (hop_ref_knee), the hips'
 lean (hop_ref_lean), the wheels' action (hop_ref_wheel, in the first --wheel-phases phases, the teacher's after
 them), the two phase times (hop_ref_times) and, with --brake, the brake after the landing (hop_ref_brake_s and
-hop_ref_brake_wheel: how long and at which wheel action). A candidate plays on one robot per riser. Its score is the mean over them
-of the treads reached, plus half the highest both wheels' bottoms came at once as a share of the riser (up to 1: a
-signal before any tread is reached; one wheel alone rises when a robot tips over), minus 0.5 for a fall.
+hop_ref_brake_wheel: how long and at which wheel action). A candidate plays on one robot per riser. Its score is
+the mean over them of the treads reached, plus half the highest both wheels' bottoms came at once as a share of the
+riser (up to 1: a signal before any tread is reached; one wheel alone rises when a robot tips over), minus 0.5 for a
+fall.
 
 A cross-entropy search refits to the best tenth each iteration and prints the best and the elite's mean score. The
 search's last mean and its best candidates are then replayed on 16 robots per riser; the best of them is printed as

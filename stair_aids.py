@@ -103,7 +103,7 @@ class StairAids:
                               f"null) per phase, 3 values, got {cfg['rewards']['hop_ref_wheel']}")
         self.since_touch = np.full(N, np.nan)       # s since the leading wheel touched a riser (contact cue), NaN: none
         self.touch_ground = np.zeros(N)             # m, the lower of the grounds under the wheels' centres at the touch
-        self.since_landing = np.full(N, np.nan)     # s since the contact hop landed (its brake, hop_ref_brake_s), NaN: none
+        self.since_landing = np.full(N, np.nan)     # s since the contact hop landed (its brake), NaN: none
         # the reference stand-up that standup_track follows (loaded only while the term weighs something)
         self.standup = StandupReference(cfg["rewards"]["standup_track_ref"], list(cfg["init"]["fallen_states"]),
                                         key="env.rewards.standup_track_ref") \
