@@ -1,10 +1,12 @@
 """Can robot.xml get up at all? A physics probe of §IV-A's four lying states, no policy involved (not in the paper).
 
     python standup_probe.py [--robots 256] [--iterations 10] [--keyframes 4] [--states front,back,left,right]
-                            [--save standup_refs.json]
+                            [--max-action A] [--save standup_refs.json]
 
 Per state, a cross-entropy search over open-loop motions: each robot plays its own sequence of K keyframes (the six
 leg position targets within the joint ranges, the two wheel actions, a hold time each), the last one held to the end.
+`--max-action A` keeps the legs' targets within A action units of the default pose (A x leg_action_scale rad): a
+policy's exploration noise is about 0.5 units, and the motions found without a bound drive the legs to their limits.
 Score of a motion: the largest min(h / h_nominal, 1) - |g_xy| over the stand-up test's 5 s (1 = upright at nominal
 height; h the base height above the ground). Each iteration refits the search to its best tenth and prints its best
 score and how many motions were upright by the stand-up rule (|g_xy| < 0.3, h >= 0.8 h_nominal) at some step. An
@@ -35,13 +37,16 @@ SIDES = {"left": "right", "right": "left"}
 class _Scene:
     """n robots lying in `state`, flat ground, no noise; motions as (n, P) parameter rows."""
 
-    def __init__(self, state: str, n: int, k: int):
+    def __init__(self, state: str, n: int, k: int, max_action: float = np.inf):
         cfg = config.default_env_config()
         cfg["sim"]["nthread"] = 1
         self.ctl, self.k = cfg["control"], k
         self.e = envmod.WheelLeggedEnv(recovery.recovery_env_cfg(cfg, state), n, seed=1, privileged=False)
         lo, hi = np.array([self.e.model.joint(j).range for j in JOINT_NAMES]).T   # the legs' joint ranges (rad) ...
         lo[WHEEL], hi[WHEEL] = -1.0, 1.0                                          # ... and the wheels' actions
+        default, reach = np.array(self.ctl["default_joint_pos"]), max_action * self.ctl["leg_action_scale"]
+        leg = np.isin(np.arange(len(JOINT_NAMES)), WHEEL, invert=True)
+        lo[leg], hi[leg] = np.maximum(lo, default - reach)[leg], np.minimum(hi, default + reach)[leg]
         self.lo, self.hi = lo, hi
         self.leg = np.ones(len(JOINT_NAMES), bool)
         self.leg[WHEEL] = False
@@ -82,15 +87,15 @@ def mirrored_rate(state: str, act: np.ndarray, ends: np.ndarray, n: int) -> floa
     return float(s.play_actions(np.repeat(mirror[None], n, 0), np.repeat(ends[None], n, 0))[1].mean())
 
 
-def search(state: str, n: int, iterations: int, k: int, seed: int = 0) -> list:
+def search(state: str, n: int, iterations: int, k: int, seed: int = 0, max_action: float = np.inf) -> list:
     """One cross-entropy search from `state`: per iteration (best score, robots upright at some step)."""
-    return _search(state, n, iterations, k, seed)[0]
+    return _search(state, n, iterations, k, seed, max_action)[0]
 
 
-def _search(state: str, n: int, iterations: int, k: int, seed: int = 0):
+def _search(state: str, n: int, iterations: int, k: int, seed: int = 0, max_action: float = np.inf):
     """search's history, and the state's motion: (actions (K, 8), end steps (K,), upright rate from fresh starts,
     the horizon in policy steps)."""
-    s = _Scene(state, n, k)
+    s = _Scene(state, n, k, max_action)
     rng = np.random.default_rng(seed)
     mu = np.concatenate([np.tile((s.lo + s.hi) / 2, k), np.full(k, 40.0)])      # hold times in policy steps
     sd = np.concatenate([np.tile((s.hi - s.lo) / 2, k), np.full(k, 25.0)])
@@ -113,16 +118,19 @@ def main(argv=None) -> None:
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--keyframes", type=int, default=4)
     p.add_argument("--states", default=",".join(PROTOCOL["recovery"]["states"]))
+    p.add_argument("--max-action", type=float, default=np.inf,
+                   help="the legs' targets within this many action units of the default pose (default: joint ranges)")
     p.add_argument("--save", default="", help="write each state's motion here (JSON, standup_ref.py's format)")
     a = p.parse_args(argv)
     states = a.states.split(",")
     bad = [s for s in states if s not in PROTOCOL["recovery"]["states"]]
-    if bad or min(a.robots, a.iterations, a.keyframes) < 1:
+    if bad or min(a.robots, a.iterations, a.keyframes) < 1 or not a.max_action > 0:
         p.error(f"--states takes {','.join(PROTOCOL['recovery']['states'])}, got {a.states!r}" if bad
-                else "--robots, --iterations and --keyframes must be >= 1")
+                else "--robots, --iterations and --keyframes must be >= 1, --max-action > 0")
     refs = {}
     for state in states:
-        history, (act, ends, rate, horizon) = _search(state, a.robots, a.iterations, a.keyframes)
+        history, (act, ends, rate, horizon) = _search(state, a.robots, a.iterations, a.keyframes,
+                                                      max_action=a.max_action)
         for it, (best, upright) in enumerate(history):
             print(f"{state} iteration {it}: best score {best:.2f}, upright at some step {upright} of {a.robots}",
                   flush=True)

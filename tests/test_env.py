@@ -1010,6 +1010,14 @@ def test_the_standup_probe_scores_motions_and_refuses_a_bad_state(capsys):
     with pytest.raises(SystemExit) as e:
         standup_probe.main(["--states", "back,sideways"])
     assert e.value.code == 2 and "--states takes front,back,left,right, got 'back,sideways'" in capsys.readouterr().err
+    # --max-action 2: the legs' targets within 2 x 0.25 rad of the default pose, also where the joint range is wider;
+    # the wheels' actions stay within +-1
+    s = standup_probe._Scene("back", 2, 1, max_action=2.0)
+    default = np.array(s.ctl["default_joint_pos"])
+    act, _ = s.decode(np.full((1, 9), 50.0))
+    assert act[0, 0].tolist() == pytest.approx([2.0, 2.0, 2.0, 1.0, 2.0, 2.0, 2.0, 1.0])
+    full = standup_probe._Scene("back", 2, 1)
+    assert (full.hi - default)[[1, 2]].min() > 0.5            # hip and knee reach beyond 0.5 rad without the bound
 
 
 def test_the_probe_saves_a_reference_standup_that_plays_in_the_policys_units(tmp_path):
