@@ -56,7 +56,7 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate",
                                          "standup_mix", "standup_mix_gate", "standup_bc_tilt")},
-    **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl")},
+    **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl", "standup_std_scale")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
                                            "standup_bc_coef", "standup_blend_s", "standup_noise_hold_s",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
@@ -232,6 +232,7 @@ LEGACY_VALUES = {
     "algorithm.standup_bc_tilt": 0.0,
     "algorithm.standup_blend_s": 0.0,
     "algorithm.standup_noise_hold_s": 0.0,    # i.i.d. exploration noise per step
+    "algorithm.standup_std_scale": 1.0,       # one σ for every robot
 }
 
 

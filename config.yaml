@@ -210,6 +210,8 @@ algorithm:
                               # PPO step's loss (stair_aids.HopAids.standup_term)
   standup_blend_s: 0.0        # s over which each keyframe of the reference stand-up is reached linearly from the one
                               # before (0 = steps, the probe's motion)
+  standup_std_scale: 1.0      # not in the paper (1 = off): a robot that is down samples with sigma x this, and PPO's
+                              # log-probabilities follow (stair_aids.HopAids.row_log_std)
   standup_noise_hold_s: 0.0   # not in the paper (0 = i.i.d. per step): s a robot that is down holds its exploration
                               # noise before a new draw (stair_aids.HopAids.exploration_noise)
   standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;

@@ -276,6 +276,7 @@ class Rollout:
         self.log_std = z(num_actions)                # std is state independent and fixed during collection
         self.ref_actions = None                      # not in the paper: (T, N, A) reference actions of HopAids
         self.standup_refs = None                     # not in the paper: (T, N, A) the reference stand-up's
+        self.std_offset = None                       # not in the paper: (T, N, 1) log σ added while down (HopAids)
         self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
 
     def group(self, robots: torch.Tensor, adv: torch.Tensor, returns: torch.Tensor) -> "Group":
@@ -285,7 +286,7 @@ class Rollout:
                      wm_valid=None if self.wm_valid is None else rows(self.wm_valid) > 0,
                      actions=rows(self.actions), mean=rows(self.mean), log_prob=rows(self.log_prob),
                      adv=rows(adv), returns=rows(returns), ref_actions=rows(self.ref_actions),
-                     standup_refs=rows(self.standup_refs))
+                     standup_refs=rows(self.standup_refs), std_offset=rows(self.std_offset))
 
 
 @dataclass(eq=False)
@@ -307,6 +308,7 @@ class Group:
     a_t: Optional[torch.Tensor] = None         # D^s: the actor's means on zᵗ, detached (L_act, logged; not in the paper)
     ref_actions: Optional[torch.Tensor] = None     # not in the paper: HopAids' reference actions
     standup_refs: Optional[torch.Tensor] = None    # not in the paper: the reference stand-up's (standup_ref.py)
+    std_offset: Optional[torch.Tensor] = None      # not in the paper: log σ added to the row's (standup_std_scale)
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -427,9 +429,10 @@ class DynaWM:
         for t in range(T):
             o_n, s_n, h_n = self._inputs(obs, update_stats=True)
             mean = self._act_mean(o_n, s_n, h_n)
-            action = mean + log_std.exp() * self.aids.exploration_noise(env, mean, t)   # idle: i.i.d. N(0, 1)
+            row_log_std = self.aids.row_log_std(env, buf, t, log_std)     # not in the paper; idle: log_std
+            action = mean + row_log_std.exp() * self.aids.exploration_noise(env, mean, t)   # idle: i.i.d. N(0, 1)
             buf.obs[t], buf.mean[t], buf.actions[t] = o_n, mean, action
-            buf.log_prob[t] = gaussian_log_prob(action, mean, log_std)
+            buf.log_prob[t] = gaussian_log_prob(action, mean, row_log_std)
             buf.values[t] = ag.value(s_n, h_n)
             if buf.hist is not None:
                 buf.hist[t] = h_n
@@ -510,7 +513,9 @@ class DynaWM:
         log_std = ag.actor.log_std
         mb_z = torch.cat([ag.policy_latent(mb_t.priv, mb_t.hist), mb_s.z_s])      # zᵗ of D^t, zˢ of D^s
         mb_mean = ag.actor(mb_z, both(mb_t, mb_s, "obs"))
-        log_prob = gaussian_log_prob(both(mb_t, mb_s, "actions"), mb_mean, log_std).split([len(mb_t), len(mb_s)])
+        offset = both(mb_t, mb_s, "std_offset")        # not in the paper (standup_std_scale); idle: None
+        row_log_std = log_std if offset is None else log_std + offset
+        log_prob = gaussian_log_prob(both(mb_t, mb_s, "actions"), mb_mean, row_log_std).split([len(mb_t), len(mb_s)])
         L_ppo = {tag: ppo_clip_loss(lp, mb.log_prob, mb.adv, alg["clip_eps"])
                  for tag, lp, mb in (("loss_ppo_t", log_prob[0], mb_t), ("loss_ppo_s", log_prob[1], mb_s)) if len(mb)}
         entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()

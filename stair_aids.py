@@ -412,6 +412,20 @@ class HopAids:
         self.standup = None                                      # (fallen states, StandupReference), when played
         self._held_eps, self._held_age = None, None              # exploration_noise's, per rollout
 
+    def row_log_std(self, env, buf: Rollout, t: int, log_std: torch.Tensor) -> torch.Tensor:
+        """log σ of the rollout's action sample at step t: the actor's (the paper), or with
+        algorithm.standup_std_scale k > 1, log σ + log k for a robot that is down (env.down), stored in buf.std_offset
+        so that PPO's log-probabilities are those of the distribution sampled. The legs' stand-up motions lie about 4
+        action units from the default pose, a walking policy's σ about 0.5 (docs/experiments.md#standup-amplitude)."""
+        import torch
+        k = self.alg["standup_std_scale"]
+        if k == 1.0:
+            return log_std
+        if buf.std_offset is None:
+            buf.std_offset = torch.zeros(*buf.log_prob.shape, 1, device=log_std.device)
+        buf.std_offset[t] = torch.from_numpy(env.down).to(log_std.device).float()[:, None] * float(np.log(k))
+        return log_std + buf.std_offset[t]
+
     def exploration_noise(self, env, like: torch.Tensor, t: int) -> torch.Tensor:
         """ε of the rollout's action sample a = μ + σ·ε at step t: i.i.d. N(0, 1) per step (the paper). With
         algorithm.standup_noise_hold_s > 0 a robot that is down (env.down) keeps its ε for that long before a new

@@ -679,3 +679,27 @@ def test_a_robot_that_is_down_holds_its_exploration_noise_for_standup_noise_hold
             first = eps[0, 0].copy()
             buf, _ = tr.collect(env, env.reset())
             assert not np.allclose(((buf.actions - buf.mean) / buf.log_std.exp()).numpy()[0, 0], first)
+
+
+def test_a_robot_that_is_down_samples_with_standup_std_scale_and_ppo_scores_that_distribution():
+    """algorithm.standup_std_scale 4: robots 0 (a student) and 5 (a teacher) are down throughout and sample with σ x 4,
+    the others with σ; buf.log_prob is the Gaussian's with log σ + log 4 on their rows. The PPO step scores the same
+    distribution: with no step taken (α_ppo 0) the ratio is 1 on every row, so each group's clipped loss is -mean(Â)."""
+    class DownEnv(FakeEnv):
+        dt = 0.02
+        down = np.array([True, False, False, False, False, True, False, False])
+
+    cfg, ag, tr = make(8, "algorithm.standup_std_scale=4.0", "algorithm.num_steps=24", "algorithm.lr_ppo=0.0",
+                       "algorithm.desired_kl=null")
+    env = DownEnv()
+    buf, _ = tr.collect(env, env.reset())
+    eps = ((buf.actions - buf.mean) / buf.log_std.exp()).numpy()                 # in units of the actor's σ
+    spread = eps.std(axis=(0, 2))                                                 # per robot, 24 steps x 8 actions
+    assert 3.0 < spread[0] < 5.0 and 3.0 < spread[5] < 5.0 and (spread[[1, 2, 3, 4, 6, 7]] < 1.5).all()
+    offset = torch.from_numpy(DownEnv.down).float()[None, :, None] * np.log(4.0)
+    expected = D.gaussian_log_prob(buf.actions, buf.mean, buf.log_std + offset)
+    assert torch.allclose(buf.log_prob, expected, atol=1e-5)
+    D_t, D_s = tr.datasets(buf)
+    out = tr.ppo_step(D_t, D_s, buf.log_std)
+    assert out["loss_ppo_t"] == pytest.approx(-D_t.adv.mean().item(), abs=1e-5)
+    assert out["loss_ppo_s"] == pytest.approx(-D_s.adv.mean().item(), abs=1e-5)
