@@ -434,7 +434,8 @@ class HopAids:
         resume continues exactly; PPO's log-probability stays the Gaussian's of the action taken."""
         import torch
         eps = torch.randn_like(like)
-        hold = int(round(self.alg["standup_noise_hold_s"] / env.dt))
+        hold_s = self.alg["standup_noise_hold_s"]
+        hold = int(round(hold_s / env.dt)) if hold_s > 0 else 0
         if hold <= 1:
             return eps
         if t == 0 or self._held_eps is None:
