@@ -185,8 +185,7 @@ class StairAids:
         # exp(-((q_knee - q_ref) / hop_ref_sigma)^2) (0..2 per robot). Zones and angles come from a scripted
         # hop over the shipped teacher that lands on 12 cm box treads (docs/experiments.md).
         r = self.env.cfg["rewards"]
-        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
-        ref = phase_values(self._hop_phase(d), r["hop_ref_knee"])
+        ref = phase_values(self._hop_phase(per_wheel=True), r["hop_ref_knee"])
         in_zone = ~np.isnan(ref)
         err = np.where(in_zone, self.env.joint_pos[:, KNEE] - np.nan_to_num(ref), 0.0)
         return (in_zone * np.exp(-np.square(err / r["hop_ref_sigma"]))).sum(1) * self._stepping_aid_on()
@@ -218,13 +217,11 @@ class StairAids:
         and always for abad."""
         env = self.env
         r = env.cfg["rewards"]
-        d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"]).min(1)
         on = self._stepping_aid_on()
-        phase = np.where(on, self._hop_phase(d), -1)
+        phase = np.where(on, self._hop_phase(per_wheel=False), -1)
         out = phase_actions(phase, r["hop_ref_knee"], r["hop_ref_lean"], r["hop_ref_wheel"], env.default_joint_pos,
                             env.cfg["control"]["leg_action_scale"])
-        braking = on & (phase < 0) & np.isfinite(self.since_landing)
-        out[braking[:, None] & np.isin(np.arange(8), WHEEL)[None]] = r["hop_ref_brake_wheel"]
+        out[np.ix_(on & (phase < 0) & np.isfinite(self.since_landing), WHEEL)] = r["hop_ref_brake_wheel"]
         return out
 
     def _update_touch(self):
@@ -245,15 +242,16 @@ class StairAids:
         brake = np.where(landed, 0.0, self.since_landing + dt)
         self.since_landing = np.where(touch | ~(brake < r["hop_ref_brake_s"]), np.nan, brake)
 
-    def _hop_phase(self, d: np.ndarray) -> np.ndarray:
-        """The reference hop's phase (-1 none, 0 crouch, 1 extension, 2 tuck) of the robots (d (N,)) or wheels
-        (d (N, 2)): by the riser distance d in hop_ref_zones, or with the contact cue by the time since the touch
-        (the same for both wheels)."""
+    def _hop_phase(self, per_wheel: bool) -> np.ndarray:
+        """The reference hop's phase (-1 none, 0 crouch, 1 extension, 2 tuck) of each wheel (N, 2) or each robot
+        (N,): by the riser distance in hop_ref_zones (a robot's: its nearer wheel's), or with the contact cue by
+        the time since the touch (the same for both wheels; _update_touch has read the riser distance)."""
         r = self.env.cfg["rewards"]
         if not self.contact_cue:
-            return distance_phase(d, r["hop_ref_zones"])
+            d = self.riser_distance(r["hop_ref_lookahead"], r["hop_ref_min_rise"])
+            return distance_phase(d if per_wheel else d.min(1), r["hop_ref_zones"])
         phase = contact_phase(self.since_touch, r["hop_ref_times"])
-        return np.broadcast_to(phase.reshape(phase.shape + (1,) * (d.ndim - 1)), d.shape)
+        return np.repeat(phase[:, None], 2, 1) if per_wheel else phase
 
     def riser_distance(self, lookahead: float, min_rise: float) -> np.ndarray:
         """(N, 2) m from each wheel's front (centre + radius along the base heading) to the first terrain point
