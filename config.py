@@ -218,8 +218,8 @@ LEGACY_VALUES = {
     "env.rewards.hop_ref_times": CURRENT,
     "env.rewards.hop_ref_wheel": [],          # the policy drove the wheels under the reference hop
     "env.rewards.hop_ref_brake_s": 0.0,       # no brake after a contact hop's landing
-    "env.rewards.upright_gate": "none",       # every term paid lying down too
     "env.rewards.hop_ref_brake_wheel": CURRENT,
+    "env.rewards.upright_gate": "none",       # every term paid lying down too
     "env.rewards.scales.standup_track": 0.0,  # no stand-up tracking reward
     "env.rewards.standup_track_ref": CURRENT,     # unused when the term weighs 0
     "env.rewards.standup_track_sigma": CURRENT,
