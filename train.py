@@ -291,6 +291,19 @@ def plot_curves(metrics_paths, out_path: str, labels=None) -> None:
     plt.close(fig)
 
 
+def claim_fresh_dir(path: str) -> str:
+    """Create and return `path`, or `path`-2, -3, ... where it exists: os.makedirs fails on an existing folder, so
+    two processes never get the same one."""
+    for i in range(1, 1000):
+        candidate = path if i == 1 else f"{path}-{i}"
+        try:
+            os.makedirs(candidate)
+            return candidate
+        except FileExistsError:
+            continue
+    raise ConfigError(f"runner.run_root: no free run folder next to {path}")
+
+
 class MetricsLog:
     """metrics.csv, one row per iteration. A new column (e.g. the first loss row) rewrites the file with the
     wider header; a resumed run keeps the rows up to the resumed iteration and drops later ones."""
@@ -439,8 +452,11 @@ class Run:
                 self.obs = env.get_observations()
         else:
             self.obs = env.reset()
+        if args.run_dir:
+            self.created_dir = not os.path.exists(self.dir)   # a run that fails before its first iteration removes it
+        else:                                           # two runs started in the same second get two folders
+            self.dir, self.created_dir = claim_fresh_dir(self.dir), True
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
-        self.created_dir = not os.path.exists(self.dir)       # a run that fails before its first iteration removes it
         os.makedirs(self.ckpt_dir, exist_ok=True)
         with open(os.path.join(self.dir, "config.yaml"), "w") as f:   # --config of this file reruns the run
             yaml.safe_dump(self.base, f, sort_keys=False)

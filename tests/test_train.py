@@ -384,3 +384,14 @@ def test_episode_stats_report_the_student_group_apart():
     row = stats.row({})
     assert row["ep_return"] == 9.0 and row["ep_return_student"] == ""
     assert "ep_return_student" not in train.EpisodeStats(2).row({})   # no student group (rma, robust)
+
+
+def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path):
+    """The default run folder is named by the second it starts in: a second claim of that name gets `-2`, a third
+    `-3`, and the folder that was there is left as it was."""
+    base = str(tmp_path / "20261225-033608-dynawm-res-mt")
+    assert train.claim_fresh_dir(base) == base
+    open(os.path.join(base, "metrics.csv"), "w").close()
+    assert train.claim_fresh_dir(base) == base + "-2"
+    assert train.claim_fresh_dir(base) == base + "-3"
+    assert os.listdir(base) == ["metrics.csv"] and os.listdir(base + "-2") == []
