@@ -56,13 +56,15 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate",
                                          "standup_mix", "standup_mix_gate", "standup_bc_tilt")},
-    **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl", "standup_std_scale")},
+    **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl", "standup_std_scale",
+                                        "standup_sil_window_s")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
                                            "standup_bc_coef", "standup_blend_s", "standup_noise_hold_s",
+                                           "standup_sil_coef",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
                                            "lr_hop_bc")},
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
-                                           "num_steps")},
+                                           "num_steps", "standup_sil_capacity", "standup_sil_batch")},
     **{f"runner.{k}": _ONE_UP for k in ("num_envs", "iterations", "save_interval", "pc_corr_samples")},
     **{f"runner.{k}": _NONNEG for k in ("pc_corr_interval", "torch_threads", "check_interval")},
     "runner.max_wall_min": _POS,
@@ -233,6 +235,10 @@ LEGACY_VALUES = {
     "algorithm.standup_blend_s": 0.0,
     "algorithm.standup_noise_hold_s": 0.0,    # i.i.d. exploration noise per step
     "algorithm.standup_std_scale": 1.0,       # one σ for every robot
+    "algorithm.standup_sil_coef": 0.0,        # no self-imitation of stand-ups
+    "algorithm.standup_sil_window_s": CURRENT,    # unused when the term weighs 0
+    "algorithm.standup_sil_capacity": CURRENT,
+    "algorithm.standup_sil_batch": CURRENT,
 }
 
 

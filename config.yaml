@@ -214,6 +214,12 @@ algorithm:
                               # log-probabilities follow (stair_aids.HopAids.row_log_std)
   standup_noise_hold_s: 0.0   # not in the paper (0 = i.i.d. per step): s a robot that is down holds its exploration
                               # noise before a new draw (stair_aids.HopAids.exploration_noise)
+  standup_sil_coef: 0.0       # not in the paper (0 = off): weight of L_sil, the mean squared gap between the actor's
+                              # mean and the actions sampled in segments that got a robot from down to upright, a
+                              # term of the PPO step's loss (standup_sil.py; stair_aids.HopAids.self_imitation_loss)
+  standup_sil_window_s: 3.0   # s: a segment keeps its last this many seconds before the robot got upright
+  standup_sil_capacity: 20000 # rows of the self-imitation memory (first in, first out)
+  standup_sil_batch: 1024     # memory rows drawn for each PPO minibatch's L_sil
   standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;
                               # the motions' last keyframes are poses passed through near upright, not stances)
 

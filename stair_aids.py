@@ -403,12 +403,14 @@ class HopAids:
     buf.ref_actions during collect.
     """
 
-    def __init__(self, agent: Agent, alg: dict, step):
+    def __init__(self, agent: Agent, alg: dict, step, is_student: torch.Tensor = None):
         self.agent, self.alg, self.step = agent, alg, step       # step: DynaWM._step
         self.imitates = bool(alg["hop_bc_coef"])
         self.imitates_standup = bool(alg["standup_bc_coef"])
         self.standup = None                                      # (fallen states, StandupReference), when played
         self._held_eps, self._held_age = None, None              # exploration_noise's, per rollout
+        self.is_student = is_student                             # DynaWM's group mask (standup_sil_coef)
+        self.memory = None                                       # StandupMemory, made at the first step it sees
 
     def row_log_std(self, env, buf: Rollout, t: int, log_std: torch.Tensor) -> torch.Tensor:
         """log σ of the rollout's action sample at step t: the actor's (the paper), or with
@@ -455,6 +457,8 @@ class HopAids:
         mix > 0, and with the reference stand-up where it plays when standup_mix > 0 (standup_ref.py); stores the
         references of the state the action is taken in (buf.ref_actions, buf.standup_refs) for the imitation step."""
         import torch
+        if self.alg["standup_sil_coef"]:
+            self._remember(env, buf, t)
         if self.imitates and buf.ref_actions is None:
             buf.ref_actions = torch.full(buf.actions.shape, float("nan"), device=action.device)
         if self.imitates_standup and buf.standup_refs is None:
@@ -476,6 +480,15 @@ class HopAids:
             if standup_mix:
                 executed = torch.where(torch.isnan(ref), executed, (1 - standup_mix) * executed + standup_mix * ref)
         return executed
+
+    def _remember(self, env, buf: Rollout, t: int) -> None:
+        """Step t's rows into the self-imitation memory (algorithm.standup_sil_coef; standup_sil.py)."""
+        from standup_sil import StandupMemory
+        if self.memory is None:
+            window = max(1, int(round(self.alg["standup_sil_window_s"] / env.dt)))
+            self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student)
+        self.memory.observe(env.is_upright(), env.episode_step == 0, env.down,
+                            {"obs": buf.obs[t], "priv": buf.priv[t], "hist": buf.hist[t], "actions": buf.actions[t]})
 
     def _standup(self, env) -> StandupReference:
         """The reference stand-up for env's lying states (loaded once per list of states)."""
@@ -505,11 +518,31 @@ class HopAids:
 
     def standup_term(self, mean_t: torch.Tensor, mb_t: Group) -> tuple:
         """The reference stand-up's imitation as a term of the PPO step's loss (algorithm.standup_bc_coef): (weighted
-        term, logs) on the teachers' rows `mean_t` (the actor's means) where mb_t.standup_refs is defined; (0, {})
-        when off. In the PPO step, not a step of its own: Adam moves every weight by about its rate whatever the
+        term, logs) on the teachers' rows `mean_t` (the actor's means) where mb_t.standup_refs is defined; plus the
+        self-imitation of the memory's stand-ups (algorithm.standup_sil_coef, self_imitation_loss); (0, {}) when off. In the PPO step, not a step of its own: Adam moves every weight by about its rate whatever the
         gradient's size, and an own step moved the upright actions enough that every robot fell
         (docs/experiments.md#reference-standup); inside the PPO step, the KL schedule brakes it too."""
-        if not self.imitates_standup or not len(mb_t):
-            return 0.0, {}
-        L = hop_bc_loss(mean_t, mb_t.standup_refs)
-        return self.alg["standup_bc_coef"] * L, {"loss_standup_bc": L.item()}
+        term, logs = 0.0, {}
+        if self.imitates_standup and len(mb_t):
+            L = hop_bc_loss(mean_t, mb_t.standup_refs)
+            term, logs = self.alg["standup_bc_coef"] * L, {"loss_standup_bc": L.item()}
+        if self.alg["standup_sil_coef"] and self.memory is not None:
+            L_sil = self.self_imitation_loss(mean_t.device)
+            if L_sil is not None:
+                term = term + self.alg["standup_sil_coef"] * L_sil
+                logs.update(loss_standup_sil=L_sil.item(), standup_sil_rows=float(self.memory.size))
+        return term, logs
+
+    def self_imitation_loss(self, device):
+        """L_sil: the mean squared gap between the actor's means and the sampled actions on a draw of
+        algorithm.standup_sil_batch rows of the stand-up memory (standup_sil.py); a teacher's row acts on E_θᵗ(s), a
+        student's on its detached zˢ, as in the PPO step. None while the memory is empty."""
+        import torch
+        mb = self.memory.sample(self.alg["standup_sil_batch"], device)
+        if mb is None:
+            return None
+        ag, st = self.agent, mb["is_student"]
+        z = ag.policy_latent(mb.get("priv"), mb.get("hist"))
+        if st.any():
+            z = torch.where(st[:, None], ag.student_encoder(mb["hist"]).detach(), z)
+        return (ag.actor(z, mb["obs"]) - mb["actions"]).square().mean()

@@ -703,3 +703,66 @@ def test_a_robot_that_is_down_samples_with_standup_std_scale_and_ppo_scores_that
     out = tr.ppo_step(D_t, D_s, buf.log_std)
     assert out["loss_ppo_t"] == pytest.approx(-D_t.adv.mean().item(), abs=1e-5)
     assert out["loss_ppo_s"] == pytest.approx(-D_s.adv.mean().item(), abs=1e-5)
+
+
+def test_the_standup_memory_keeps_the_last_window_of_segments_that_went_from_down_to_upright():
+    """StandupMemory, window 4: robot 0 is down for steps 0-5 and upright at step 6, so its rows of steps 2-5 are
+    stored, oldest first; robot 1 is upright throughout (nothing); robot 2 is tilted but never down, then upright
+    (nothing); robot 0's second segment ends in a new episode before it is upright (dropped)."""
+    from standup_sil import StandupMemory
+    mem = StandupMemory(3, window=4, capacity=10, is_student=torch.tensor([True, False, False]))
+
+    def step(t, upright, new, down):
+        rows = {"obs": torch.full((3, 2), float(t)), "priv": None, "actions": torch.full((3, 1), 10.0 * t)}
+        mem.observe(np.array(upright), np.array(new), np.array(down), rows)
+
+    for t in range(6):
+        step(t, [False, True, t >= 3], [t == 0] * 3, [True, False, False])
+    step(6, [True, True, True], [False] * 3, [False] * 3)
+    assert mem.size == 4 and mem.segments == 1 and set(mem.memory) == {"obs", "actions", "is_student"}
+    assert mem.memory["actions"][:4, 0].tolist() == [20.0, 30.0, 40.0, 50.0]
+    assert mem.memory["obs"][:4, 0].tolist() == [2.0, 3.0, 4.0, 5.0] and mem.memory["is_student"][:4].all()
+    for t in range(7, 9):
+        step(t, [False, True, True], [False] * 3, [True, False, False])
+    step(9, [True, True, True], [True, False, False], [False] * 3)      # reset to an upright start: dropped
+    assert mem.size == 4 and mem.segments == 1
+    batch = mem.sample(50, "cpu")
+    assert set(batch["actions"][:, 0].tolist()) <= {20.0, 30.0, 40.0, 50.0} and batch["obs"].shape == (50, 2)
+
+
+def test_standup_self_imitation_pulls_the_mean_toward_the_actions_that_got_a_robot_up():
+    """algorithm.standup_sil_coef: robot 3 (a teacher) is down for the first 12 steps of a rollout and upright from
+    step 12; its sampled actions of those steps enter the memory, and in the next update L_sil pulls its means there:
+    the mean squared gap to them falls further than in the same update with the coefficient 0 (same seed, same
+    rollouts), which logs no L_sil."""
+    class UpEnv(FakeEnv):
+        dt = 0.02
+
+        def __init__(self):
+            super().__init__()
+            self.episode_step = np.ones(8, np.int64)
+            self.down = np.zeros(8, bool)
+
+        def is_upright(self):
+            up = np.ones(8, bool)
+            up[3] = self.t >= 12
+            self.down[3] = self.t < 12
+            return up
+
+    gaps = {}
+    for coef in (100.0, 0.0):
+        cfg, ag, tr = make(8, f"algorithm.standup_sil_coef={coef}", "algorithm.num_steps=24",
+                           "algorithm.desired_kl=null", "algorithm.lr_ppo=0.01")
+        env = UpEnv()
+        buf, _ = tr.collect(env, env.reset())
+        obs, priv, act = buf.obs[:12, 3], buf.priv[:12, 3], buf.actions[:12, 3]
+        if coef:
+            assert tr.aids.memory.size == 12 and torch.equal(tr.aids.memory.memory["actions"][:12], act)
+        gap = lambda: (ag.actor(ag.teacher_encoder(priv), obs) - act).square().mean().item()
+        with torch.no_grad():
+            before = gap()
+        logs = tr.update(buf)
+        with torch.no_grad():
+            gaps[coef] = before - gap()
+        assert ("loss_standup_sil" in logs) == (coef > 0)
+    assert gaps[100.0] > gaps[0.0] + 0.05

@@ -1,0 +1,80 @@
+"""Not in the paper: self-imitation of the stand-ups that exploration found (algorithm.standup_sil_coef > 0).
+
+A robot that was down and got upright did it with the actions it sampled, in states of its own. The memory keeps
+those (input, action) rows and the PPO step pulls the actor's mean toward them: filtered behaviour cloning, as in
+self-imitation learning (Oh et al., 2018) with "the return beat the value" replaced by "the robot got upright".
+Why it is needed: the exploration that finds stand-ups samples a robot that is down with σ·k (standup_std_scale),
+and PPO's pull on a row's mean, (a − μ)/σ_row², is k times weaker per unit of the action's deviation than on an
+upright row; with k = 8 the mean hardly followed the stand-ups that the samples found
+(docs/experiments.md#standup-sil).
+
+A segment is a robot's steps since its episode began or it was last upright, the last `window` of them kept. When the
+robot is upright again and the segment held a step down (env.down), the segment's rows go into a first-in first-out
+memory of `capacity` rows. A new episode drops the segment. The memory is not saved in a checkpoint: a resumed run
+starts with an empty one (docs/choices.md#standup-sil).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class StandupMemory:
+    """The rollout-side bookkeeping and the memory of upright-ending segments; `observe` once a control step (from
+    HopAids.execute), `sample` in the PPO step."""
+
+    FIELDS = ("obs", "priv", "hist", "actions")
+
+    def __init__(self, num_envs: int, window: int, capacity: int, is_student: torch.Tensor):
+        self.N, self.window, self.capacity = num_envs, window, capacity
+        self.is_student = is_student.cpu()
+        self.ring = None                                    # {field: (N, window, ...)}, allocated at the first row
+        self.length = np.zeros(num_envs, np.int64)          # rows written into the segment (may exceed window)
+        self.was_down = np.zeros(num_envs, bool)
+        self.memory, self.size, self.head = None, 0, 0      # {field: (capacity, ...)}, FIFO
+        self.segments = 0                                   # segments stored (logged)
+
+    def _alloc(self, rows: dict, n: int) -> dict:
+        return {k: torch.zeros(n, *v.shape[1:]) for k, v in rows.items()}
+
+    def observe(self, upright: np.ndarray, new_episode: np.ndarray, down: np.ndarray, rows: dict) -> None:
+        """One control step. upright, new_episode, down: (N,) of the state the action is taken in (a new episode:
+        the robot was reset since the last step; down: env.down); rows: {field: (N, ...)} the inputs and the sampled
+        action of this step (None: a variant without that input). First closes the segments that reached upright
+        (stored where one held a step down) and drops those of new episodes; then writes this step's row for every
+        robot that is not upright."""
+        rows = {k: v.detach().cpu() for k, v in rows.items() if v is not None}
+        if self.ring is None:
+            self.ring = {k: v.new_zeros(self.N, self.window, *v.shape[1:]) for k, v in rows.items()}
+            self.memory = self._alloc(rows, self.capacity)
+            self.memory["is_student"] = torch.zeros(self.capacity, dtype=torch.bool)
+        for i in np.flatnonzero(upright & self.was_down & (self.length > 0) & ~new_episode):
+            self._store(i)
+        end = upright | new_episode
+        self.length[end], self.was_down[end] = 0, False
+        write = np.flatnonzero(~upright)
+        slot = torch.from_numpy(self.length[write] % self.window)
+        for k, v in rows.items():
+            self.ring[k][torch.from_numpy(write), slot] = v[write]
+        self.length[write] += 1
+        self.was_down[write] |= down[write]
+
+    def _store(self, i: int) -> None:
+        n = int(min(self.length[i], self.window))
+        order = (np.arange(self.length[i] - n, self.length[i]) % self.window)      # oldest first
+        if n > self.capacity:
+            order, n = order[-self.capacity:], self.capacity
+        at = (self.head + np.arange(n)) % self.capacity
+        for k, ring in self.ring.items():
+            self.memory[k][at] = ring[i, order]
+        self.memory["is_student"][at] = bool(self.is_student[i])
+        self.head, self.size = int((self.head + n) % self.capacity), min(self.capacity, self.size + n)
+        self.segments += 1
+
+    def sample(self, n: int, device) -> dict | None:
+        """n rows drawn uniformly from the memory (with replacement), on `device`; None while it is empty."""
+        if self.size == 0:
+            return None
+        idx = torch.randint(self.size, (n,))
+        return {k: v[idx].to(device) for k, v in self.memory.items()}
