@@ -211,6 +211,7 @@ LEGACY_VALUES = {
     "env.init.fallen_prob": 0.0,              # every robot started upright
     "env.init.fallen_states": CURRENT,        # unused when fallen_prob is 0
     "env.init.fallen_offset": CURRENT,
+    "env.init.fallen_on_lanes": True,         # fallen starts on every terrain
     "env.termination.down_time_s": 0.0,       # a fall ended the episode at once
     "runner.check_interval": 0,               # no in-training check
     "policy.student_encoder_type": "mlp",     # the flattened-history MLP

@@ -35,6 +35,7 @@ env:
                               # none; docs/choices.md#fallen-starts); 0 = every robot starts upright
     fallen_states: [front, back, left, right]   # §IV-A "front, down, or lying on either side" (docs/choices.md)
     fallen_offset: 0.3        # rad, uniform +- perturbation of a fallen start's roll and pitch (§IV-A's "pose offset")
+    fallen_on_lanes: true     # false (not in the paper): in terrain.mode stairs only the flat field's robots start lying
   terrain:
     mode: curriculum          # curriculum (training grid) | flat | stairs (evaluation lanes)
     horizontal_scale: 0.1     # m between height samples; a riser becomes a ramp this wide (legged_gym: 0.1). docs/choices.md

@@ -588,6 +588,8 @@ class WheelLeggedEnv(TableIIIRewards):
         qpos[:, self.joint_qpos] = joint
         # §IV-A's fallen starts (fallen.py), drawn after every other draw: upright-only configs keep their RNG stream
         state = fallen_starts.draw_states(self.rng, init, n)
+        if not init["fallen_on_lanes"]:     # not in the paper: the lanes keep upright starts, the field lies
+            state = np.where(self.on_lane[ids], -1, state)
         lying = state >= 0
         if lying.any():
             qpos[lying, 3:7] = fallen_starts.lying_quats(self.rng, init, state[lying], yaw[lying])

@@ -752,6 +752,20 @@ def test_fallen_prob_is_the_share_of_fallen_starts_and_zero_draws_nothing():
     assert np.array_equal(a._qpos, b._qpos) and (a.start_state == -1).all()
 
 
+def test_fallen_on_lanes_false_lays_only_the_flat_fields_robots():
+    """Stairs layout of 2 lanes and 1 flat-field column, every reset lying: with env.init.fallen_on_lanes false the
+    lane robots (columns 0, 1) start upright and the field's (column 2) lying; with the default every robot lies."""
+    over = ("env.terrain.mode=stairs", "env.terrain.stairs.flat_field_columns=1", *FALLEN)
+    e = make_env(6, overrides=(*over, "env.init.fallen_on_lanes=false"), lanes=[LANE, LANE])
+    e.reset()
+    assert e.on_lane.tolist() == [True, True, False] * 2
+    assert (e.start_state[e.on_lane] == -1).all() and (e.start_state[~e.on_lane] >= 0).all()
+    assert e.is_upright()[e.on_lane].all() and not e.is_upright()[~e.on_lane].any()
+    e = make_env(6, overrides=over, lanes=[LANE, LANE])
+    e.reset()
+    assert (e.start_state >= 0).all()
+
+
 def test_a_robot_lying_still_is_ended_only_after_down_time_and_unstable_and_timeout_still_end():
     e = make_env(3, overrides=(*FLAT, *FALLEN, "env.termination.down_time_s=1.0", "env.episode_length_s=3.0"))
     e.reset()
