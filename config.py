@@ -55,7 +55,8 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
     (1, None, True, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate",
-                                         "standup_mix", "standup_mix_gate", "standup_bc_tilt")},
+                                         "standup_mix", "standup_mix_gate", "standup_bc_tilt",
+                                         "standup_aid_tilt")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl", "standup_std_scale",
                                         "standup_sil_window_s")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
@@ -237,6 +238,7 @@ LEGACY_VALUES = {
     "algorithm.standup_noise_hold_s": 0.0,    # i.i.d. exploration noise per step
     "algorithm.standup_std_scale": 1.0,       # one σ for every robot
     "algorithm.standup_sil_coef": 0.0,        # no self-imitation of stand-ups
+    "algorithm.standup_aid_tilt": 0.0,        # the stand-up aids on every robot that is down
     "algorithm.standup_sil_window_s": CURRENT,    # unused when the term weighs 0
     "algorithm.standup_sil_capacity": CURRENT,
     "algorithm.standup_sil_batch": CURRENT,

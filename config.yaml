@@ -215,6 +215,8 @@ algorithm:
                               # log-probabilities follow (stair_aids.HopAids.row_log_std)
   standup_noise_hold_s: 0.0   # not in the paper (0 = i.i.d. per step): s a robot that is down holds its exploration
                               # noise before a new draw (stair_aids.HopAids.exploration_noise)
+  standup_aid_tilt: 0.0       # |g_xy| above which a down robot gets standup_std_scale, standup_noise_hold_s and counts
+                              # as down for standup_sil_coef (0 = every robot that is down, env.termination's rule)
   standup_sil_coef: 0.0       # not in the paper (0 = off): weight of L_sil, the mean squared gap between the actor's
                               # mean and the actions sampled in segments that got a robot from down to upright, a
                               # term of the PPO step's loss (standup_sil.py; stair_aids.HopAids.self_imitation_loss)

@@ -412,9 +412,17 @@ class HopAids:
         self.is_student = is_student                             # DynaWM's group mask (standup_sil_coef)
         self.memory = None                                       # StandupMemory, made at the first step it sees
 
+    def lying_down(self, env) -> np.ndarray:
+        """(N,) the robots the stand-up aids treat as down: env.down, and with algorithm.standup_aid_tilt > 0 a tilt
+        |g_xy| above it too, so that a climber whose base touches a riser's nosing is left alone."""
+        tilt = self.alg["standup_aid_tilt"]
+        if tilt <= 0:
+            return env.down
+        return env.down & (np.linalg.norm(env.projected_gravity[:, :2], axis=1) > tilt)
+
     def row_log_std(self, env, buf: Rollout, t: int, log_std: torch.Tensor) -> torch.Tensor:
         """log σ of the rollout's action sample at step t: the actor's (the paper), or with
-        algorithm.standup_std_scale k > 1, log σ + log k for a robot that is down (env.down), stored in buf.std_offset
+        algorithm.standup_std_scale k > 1, log σ + log k for a robot that is down (lying_down), stored in buf.std_offset
         so that PPO's log-probabilities are those of the distribution sampled. The legs' stand-up motions lie about 4
         action units from the default pose, a walking policy's σ about 0.5 (docs/experiments.md#standup-amplitude)."""
         import torch
@@ -423,12 +431,12 @@ class HopAids:
             return log_std
         if buf.std_offset is None:
             buf.std_offset = torch.zeros(*buf.log_prob.shape, 1, device=log_std.device)
-        buf.std_offset[t] = torch.from_numpy(env.down).to(log_std.device).float()[:, None] * float(np.log(k))
+        buf.std_offset[t] = torch.from_numpy(self.lying_down(env)).to(log_std.device).float()[:, None] * float(np.log(k))
         return log_std + buf.std_offset[t]
 
     def exploration_noise(self, env, like: torch.Tensor, t: int) -> torch.Tensor:
         """ε of the rollout's action sample a = μ + σ·ε at step t: i.i.d. N(0, 1) per step (the paper). With
-        algorithm.standup_noise_hold_s > 0 a robot that is down (env.down) keeps its ε for that long before a new
+        algorithm.standup_noise_hold_s > 0 a robot that is down (lying_down) keeps its ε for that long before a new
         draw, so that its exploration holds coordinated targets, as a stand-up needs and per-step noise filtered by
         the PD law does not give (docs/experiments.md#getting-up). Drawn afresh at each rollout's start, so a
         resume continues exactly; PPO's log-probability stays the Gaussian's of the action taken."""
@@ -440,7 +448,7 @@ class HopAids:
             return eps
         if t == 0 or self._held_eps is None:
             self._held_eps, self._held_age = eps.clone(), np.zeros(len(eps), np.int64)
-        redraw = ~env.down | (self._held_age >= hold)
+        redraw = ~self.lying_down(env) | (self._held_age >= hold)
         r = torch.from_numpy(redraw).to(eps.device)
         self._held_eps[r] = eps[r]
         self._held_age = np.where(redraw, 1, self._held_age + 1)
@@ -487,7 +495,7 @@ class HopAids:
         if self.memory is None:
             window = max(1, int(round(self.alg["standup_sil_window_s"] / env.dt)))
             self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student)
-        self.memory.observe(env.is_upright(), env.episode_step == 0, env.down,
+        self.memory.observe(env.is_upright(), env.episode_step == 0, self.lying_down(env),
                             {"obs": buf.obs[t], "priv": buf.priv[t], "hist": buf.hist[t], "actions": buf.actions[t]})
 
     def _standup(self, env) -> StandupReference:

@@ -766,3 +766,20 @@ def test_standup_self_imitation_pulls_the_mean_toward_the_actions_that_got_a_rob
             gaps[coef] = before - gap()
         assert ("loss_standup_sil" in logs) == (coef > 0)
     assert gaps[100.0] > gaps[0.0] + 0.05
+
+
+def test_standup_aid_tilt_keeps_the_wide_exploration_off_a_down_robot_that_is_not_lying():
+    """algorithm.standup_aid_tilt 0.7 with standup_std_scale 4: robots 0 and 5 are both down, robot 0 lying on its side
+    (|g_xy| = 1) and robot 5 upright with a base contact (|g_xy| = 0.2); only robot 0 samples with σ x 4."""
+    class DownEnv(FakeEnv):
+        dt = 0.02
+        down = np.array([True, False, False, False, False, True, False, False])
+        projected_gravity = np.tile([0.2, 0.0, -0.98], (8, 1))
+        projected_gravity[0] = [0.0, 1.0, 0.0]
+
+    cfg, ag, tr = make(8, "algorithm.standup_std_scale=4.0", "algorithm.standup_aid_tilt=0.7")
+    buf, _ = tr.collect(DownEnv(), DownEnv().reset())
+    want = torch.tensor([np.log(4.0)] + [0.0] * 7, dtype=torch.float32)
+    assert torch.allclose(buf.std_offset[:, :, 0], want.expand(buf.std_offset.shape[0], 8))
+    spread = ((buf.actions - buf.mean) / buf.log_std.exp()).numpy().std(axis=(0, 2))
+    assert 3.0 < spread[0] < 5.0 and spread[5] < 1.5
