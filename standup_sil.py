@@ -8,9 +8,11 @@ and PPO's pull on a row's mean, (a − μ)/σ_row², is k times weaker per unit 
 upright row; with k = 8 the mean hardly followed the stand-ups that the samples found
 (docs/experiments.md#standup-sil).
 
-A segment is a robot's steps since its episode began or it was last upright, the last `window` of them kept. When the
-robot is upright again and the segment held a step down (env.down), the segment's rows go into a first-in first-out
-memory of `capacity` rows. A new episode drops the segment. The memory is not saved in a checkpoint: a resumed run
+A segment is a robot's steps from its first step down (HopAids.lying_down) until it is upright again, the last
+`window` of them kept; then its rows go into a first-in first-out memory of `capacity` rows. A new episode drops the
+segment. The steps before the fall are not in it: on the stairs a crouching climber is not upright (its base is low),
+and a segment from the last upright step held the failed hop that ended in the fall
+(docs/experiments.md#standup-lanes). The memory is not saved in a checkpoint: a resumed run
 starts with an empty one (docs/choices.md#standup-sil).
 """
 
@@ -43,7 +45,7 @@ class StandupMemory:
         the robot was reset since the last step; down: env.down); rows: {field: (N, ...)} the inputs and the sampled
         action of this step (None: a variant without that input). First closes the segments that reached upright
         (stored where one held a step down) and drops those of new episodes; then writes this step's row for every
-        robot that is not upright."""
+        robot that has been down since it was last upright."""
         rows = {k: v.detach().cpu() for k, v in rows.items() if v is not None}
         if self.ring is None:
             self.ring = {k: v.new_zeros(self.N, self.window, *v.shape[1:]) for k, v in rows.items()}
@@ -53,12 +55,12 @@ class StandupMemory:
             self._store(i)
         end = upright | new_episode
         self.length[end], self.was_down[end] = 0, False
-        write = np.flatnonzero(~upright)
+        self.was_down |= down & ~upright
+        write = np.flatnonzero(self.was_down)
         slot = torch.from_numpy(self.length[write] % self.window)
         for k, v in rows.items():
             self.ring[k][torch.from_numpy(write), slot] = v[write]
         self.length[write] += 1
-        self.was_down[write] |= down[write]
 
     def _store(self, i: int) -> None:
         n = int(min(self.length[i], self.window))

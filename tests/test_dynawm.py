@@ -708,26 +708,30 @@ def test_a_robot_that_is_down_samples_with_standup_std_scale_and_ppo_scores_that
 def test_the_standup_memory_keeps_the_last_window_of_segments_that_went_from_down_to_upright():
     """StandupMemory, window 4: robot 0 is down for steps 0-5 and upright at step 6, so its rows of steps 2-5 are
     stored, oldest first; robot 1 is upright throughout (nothing); robot 2 is tilted but never down, then upright
-    (nothing); robot 0's second segment ends in a new episode before it is upright (dropped)."""
+    (nothing); robot 3 crouches (not upright, not down) at steps 0-2, is down at 3-4 and upright at 5: its rows of
+    steps 3-4 alone. Robot 0's second segment ends in a new episode before it is upright (dropped)."""
     from standup_sil import StandupMemory
-    mem = StandupMemory(3, window=4, capacity=10, is_student=torch.tensor([True, False, False]))
+    mem = StandupMemory(4, window=4, capacity=10, is_student=torch.tensor([True, False, False, False]))
 
     def step(t, upright, new, down):
-        rows = {"obs": torch.full((3, 2), float(t)), "priv": None, "actions": torch.full((3, 1), 10.0 * t)}
+        rows = {"obs": torch.full((4, 2), float(t)), "priv": None,
+                "actions": torch.arange(4.0)[:, None] + 10.0 * t}      # robot i's action at step t: 10 t + i
         mem.observe(np.array(upright), np.array(new), np.array(down), rows)
 
     for t in range(6):
-        step(t, [False, True, t >= 3], [t == 0] * 3, [True, False, False])
-    step(6, [True, True, True], [False] * 3, [False] * 3)
-    assert mem.size == 4 and mem.segments == 1 and set(mem.memory) == {"obs", "actions", "is_student"}
-    assert mem.memory["actions"][:4, 0].tolist() == [20.0, 30.0, 40.0, 50.0]
-    assert mem.memory["obs"][:4, 0].tolist() == [2.0, 3.0, 4.0, 5.0] and mem.memory["is_student"][:4].all()
+        step(t, [False, True, t >= 3, t >= 5], [t == 0] * 4, [True, False, False, t in (3, 4)])
+    assert mem.size == 2 and mem.memory["actions"][:2, 0].tolist() == [33.0, 43.0]
+    assert not mem.memory["is_student"][:2].any()
+    step(6, [True] * 4, [False] * 4, [False] * 4)
+    assert mem.size == 6 and mem.segments == 2 and set(mem.memory) == {"obs", "actions", "is_student"}
+    assert mem.memory["actions"][2:6, 0].tolist() == [20.0, 30.0, 40.0, 50.0]
+    assert mem.memory["obs"][2:6, 0].tolist() == [2.0, 3.0, 4.0, 5.0] and mem.memory["is_student"][2:6].all()
     for t in range(7, 9):
-        step(t, [False, True, True], [False] * 3, [True, False, False])
-    step(9, [True, True, True], [True, False, False], [False] * 3)      # reset to an upright start: dropped
-    assert mem.size == 4 and mem.segments == 1
+        step(t, [False, True, True, True], [False] * 4, [True, False, False, False])
+    step(9, [True] * 4, [True, False, False, False], [False] * 4)      # reset to an upright start: dropped
+    assert mem.size == 6 and mem.segments == 2
     batch = mem.sample(50, "cpu")
-    assert set(batch["actions"][:, 0].tolist()) <= {20.0, 30.0, 40.0, 50.0} and batch["obs"].shape == (50, 2)
+    assert set(batch["actions"][:, 0].tolist()) <= {20.0, 30.0, 40.0, 50.0, 33.0, 43.0} and batch["obs"].shape == (50, 2)
 
 
 def test_standup_self_imitation_pulls_the_mean_toward_the_actions_that_got_a_robot_up():
