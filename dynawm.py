@@ -369,7 +369,7 @@ class DynaWM:
             self.params["student"] = [*agent.student_encoder.parameters(),
                                       *(agent.predictor.parameters() if agent.momentum else [])]
             lrs["student"] = alg["lr_student"]
-        self.aids = HopAids(agent, alg, self._step, self.is_student)      # not in the paper; idle at the defaults (the paper)
+        self.aids = HopAids(agent, alg, self._step, self.is_student)   # not in the paper; idle at the defaults
         if self.aids.imitates:
             self.params["hop_bc"], lrs["hop_bc"] = self.aids.imitation_params(self.params["ppo"]), alg["lr_hop_bc"]
         # fused Adam: one kernel per step instead of a loop over tensors (4x faster on CPU for these nets)

@@ -422,7 +422,7 @@ class HopAids:
 
     def row_log_std(self, env, buf: Rollout, t: int, log_std: torch.Tensor) -> torch.Tensor:
         """log σ of the rollout's action sample at step t: the actor's (the paper), or with
-        algorithm.standup_std_scale k > 1, log σ + log k for a robot that is down (lying_down), stored in buf.std_offset
+        algorithm.standup_std_scale k > 1, log σ + log k for a robot that is down (lying_down), kept in buf.std_offset
         so that PPO's log-probabilities are those of the distribution sampled. The legs' stand-up motions lie about 4
         action units from the default pose, a walking policy's σ about 0.5 (docs/experiments.md#standup-amplitude)."""
         import torch
@@ -431,12 +431,13 @@ class HopAids:
             return log_std
         if buf.std_offset is None:
             buf.std_offset = torch.zeros(*buf.log_prob.shape, 1, device=log_std.device)
-        buf.std_offset[t] = torch.from_numpy(self.lying_down(env)).to(log_std.device).float()[:, None] * float(np.log(k))
+        lying = torch.from_numpy(self.lying_down(env)).to(log_std.device).float()
+        buf.std_offset[t] = lying[:, None] * float(np.log(k))
         return log_std + buf.std_offset[t]
 
     def exploration_noise(self, env, like: torch.Tensor, t: int) -> torch.Tensor:
         """ε of the rollout's action sample a = μ + σ·ε at step t: i.i.d. N(0, 1) per step (the paper). With
-        algorithm.standup_noise_hold_s > 0 a robot that is down (lying_down) keeps its ε for that long before a new
+        algorithm.standup_noise_hold_s > 0 a robot that is down (lying_down) keeps its ε that long before a new
         draw, so that its exploration holds coordinated targets, as a stand-up needs and per-step noise filtered by
         the PD law does not give (docs/experiments.md#getting-up). Drawn afresh at each rollout's start, so a
         resume continues exactly; PPO's log-probability stays the Gaussian's of the action taken."""
@@ -527,7 +528,8 @@ class HopAids:
     def standup_term(self, mean_t: torch.Tensor, mb_t: Group) -> tuple:
         """The reference stand-up's imitation as a term of the PPO step's loss (algorithm.standup_bc_coef): (weighted
         term, logs) on the teachers' rows `mean_t` (the actor's means) where mb_t.standup_refs is defined; plus the
-        self-imitation of the memory's stand-ups (algorithm.standup_sil_coef, self_imitation_loss); (0, {}) when off. In the PPO step, not a step of its own: Adam moves every weight by about its rate whatever the
+        self-imitation of the memory's stand-ups (algorithm.standup_sil_coef, self_imitation_loss); (0, {}) when
+        off. In the PPO step, not a step of its own: Adam moves every weight by about its rate whatever the
         gradient's size, and an own step moved the upright actions enough that every robot fell
         (docs/experiments.md#reference-standup); inside the PPO step, the KL schedule brakes it too."""
         term, logs = 0.0, {}

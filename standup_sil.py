@@ -4,9 +4,9 @@ A robot that was down and got upright did it with the actions it sampled, in sta
 those (input, action) rows and the PPO step pulls the actor's mean toward them: filtered behaviour cloning, as in
 self-imitation learning (Oh et al., 2018) with "the return beat the value" replaced by "the robot got upright".
 Why it is needed: the exploration that finds stand-ups samples a robot that is down with σ·k (standup_std_scale),
-and PPO's pull on a row's mean, (a − μ)/σ_row², is k times weaker per unit of the action's deviation than on an
-upright row; with k = 8 the mean hardly followed the stand-ups that the samples found
-(docs/experiments.md#standup-sil).
+and PPO's pull on a row's mean, (a − μ)/σ_row², is then k times weaker for a typical sample than on an upright row
+(the deviation k times larger, 1/σ_row² k² times smaller); with k = 8 the mean hardly followed the stand-ups that
+the samples found (docs/experiments.md#standup-sil).
 
 A segment is a robot's steps from its first step down (HopAids.lying_down) until it is upright again, the last
 `window` of them kept; then its rows go into a first-in first-out memory of `capacity` rows. A new episode drops the
@@ -25,8 +25,6 @@ import torch
 class StandupMemory:
     """The rollout-side bookkeeping and the memory of upright-ending segments; `observe` once a control step (from
     HopAids.execute), `sample` in the PPO step."""
-
-    FIELDS = ("obs", "priv", "hist", "actions")
 
     def __init__(self, num_envs: int, window: int, capacity: int, is_student: torch.Tensor):
         self.N, self.window, self.capacity = num_envs, window, capacity
