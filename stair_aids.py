@@ -492,8 +492,8 @@ class HopAids:
 
     def _remember(self, env, buf: Rollout, t: int) -> None:
         """Step t's rows into the self-imitation memory (algorithm.standup_sil_coef; standup_sil.py)."""
-        from standup_sil import StandupMemory
         if self.memory is None:
+            from standup_sil import StandupMemory       # torch at import: env.py imports this file without it
             window = max(1, int(round(self.alg["standup_sil_window_s"] / env.dt)))
             self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student)
         self.memory.observe(env.is_upright(), env.episode_step == 0, self.lying_down(env),

@@ -33,10 +33,7 @@ class StandupMemory:
         self.length = np.zeros(num_envs, np.int64)          # rows written into the segment (may exceed window)
         self.was_down = np.zeros(num_envs, bool)
         self.memory, self.size, self.head = None, 0, 0      # {field: (capacity, ...)}, FIFO
-        self.segments = 0                                   # segments stored (logged)
-
-    def _alloc(self, rows: dict, n: int) -> dict:
-        return {k: torch.zeros(n, *v.shape[1:]) for k, v in rows.items()}
+        self.segments = 0                                   # segments stored so far
 
     def observe(self, upright: np.ndarray, new_episode: np.ndarray, down: np.ndarray, rows: dict) -> None:
         """One control step. upright, new_episode, down: (N,) of the state the action is taken in (a new episode:
@@ -47,7 +44,7 @@ class StandupMemory:
         rows = {k: v.detach().cpu() for k, v in rows.items() if v is not None}
         if self.ring is None:
             self.ring = {k: v.new_zeros(self.N, self.window, *v.shape[1:]) for k, v in rows.items()}
-            self.memory = self._alloc(rows, self.capacity)
+            self.memory = {k: v.new_zeros(self.capacity, *v.shape[1:]) for k, v in rows.items()}
             self.memory["is_student"] = torch.zeros(self.capacity, dtype=torch.bool)
         for i in np.flatnonzero(upright & self.was_down & (self.length > 0) & ~new_episode):
             self._store(i)

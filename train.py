@@ -300,7 +300,7 @@ def claim_fresh_dir(path: str) -> str:
             os.makedirs(candidate)
             return candidate
         except FileExistsError:
-            continue
+            pass
     raise ConfigError(f"runner.run_root: no free run folder next to {path}")
 
 
