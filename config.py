@@ -76,6 +76,7 @@ BOUNDS = {
                                      "termination.stall_time_s", "terrain.stairs.flat_field_columns",
                                      "termination.down_time_s", "init.fallen_offset", "rewards.hop_ref_brake_s")},
     "env.init.fallen_prob": _UNIT,
+    "policy.standup_actor_tilt": _UNIT,
     **{f"env.{k}": _ONE_UP for k in ("sim.decimation", "observation.history_len", "terrain.num_levels")},
     **{f"policy.{k}": _POS for k in ("init_std", "obs_clip")},
     "policy.latent_dim": _ONE_UP,
@@ -239,6 +240,7 @@ LEGACY_VALUES = {
     "algorithm.standup_std_scale": 1.0,       # one σ for every robot
     "algorithm.standup_sil_coef": 0.0,        # no self-imitation of stand-ups
     "algorithm.standup_aid_tilt": 0.0,        # the stand-up aids on every robot that is down
+    "policy.standup_actor_tilt": 0.0,         # one actor
     "algorithm.standup_sil_window_s": CURRENT,    # unused when the term weighs 0
     "algorithm.standup_sil_capacity": CURRENT,
     "algorithm.standup_sil_batch": CURRENT,

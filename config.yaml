@@ -243,6 +243,8 @@ policy:
   critic: [128, 64, 32]       # hidden widths of the privileged critic on s_t
   predictor: [64]             # q_ξ hidden widths, zˢ -> latent (BYOL predictor)
   init_std: 1.0               # initial action std (CTS)
+  standup_actor_tilt: 0.0     # not in the paper (0 = off, the paper's one actor): a second actor drives a robot whose
+                              # |g_xy| in o_t is above this (getting up); a resume may add it, as a copy of the actor
   obs_clip: 5.0               # normalized observations are clipped to +-this
   world_model:
     width: 128                # width of h_i in eq. 6 (and of the resnet / mlp variants)

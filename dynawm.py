@@ -30,7 +30,8 @@ from stair_aids import HopAids
 
 METHODS = ("dynawm", "cts", "rma", "robust")
 NETWORKS = ("obs_norm", "priv_norm", "teacher_encoder", "student_encoder", "target_encoder", "predictor",
-            "world_model", "actor", "critic")
+            "world_model", "actor", "standup_actor", "critic")
+GRAVITY_XY = slice(3, 5)      # o_t's projected gravity x, y (env.obs_layout: ang_vel 3 | projected_gravity 3 | ...)
 
 
 class NonFiniteLoss(RuntimeError):
@@ -99,6 +100,10 @@ class Agent(nn.Module):
             self.world_model = WorldModel(self.wm_kind, wm_in, num_privileged,
                                           pol["world_model"]["width"], pol["world_model"]["num_blocks"])
         self.actor = Actor(lat, num_obs, pol["actor"], num_actions, act, pol["init_std"])         # θ, std
+        # not in the paper (policy.standup_actor_tilt > 0): a second actor for a robot tilted above the tilt, so that
+        # learning to get up does not move the actor that climbs (docs/choices.md#standup-actor)
+        self.standup_tilt = pol["standup_actor_tilt"]
+        self.standup_actor = Actor(lat, num_obs, pol["actor"], num_actions, act, None) if self.standup_tilt > 0 else None
         critic_in = num_obs * history_len if self.ppo_on_history else num_privileged
         self.critic = Critic(critic_in, pol["critic"], act)                                       # φ
 
@@ -147,11 +152,28 @@ class Agent(nn.Module):
 
     def act_teacher(self, privileged: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic teacher action actor(E_θᵗ(s), o)."""
-        return self.actor(self.teacher_latent(privileged), self.obs_norm(obs))
+        return self.mean_action(self.teacher_latent(privileged), self.obs_norm(obs), self.standup_gate(obs))
 
     def act_student(self, obs_history: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic deployed action actor(E_θˢ(o_hist), o) (§IV-D: student encoder + actor)."""
-        return self.actor(self.student_latent(obs_history), self.obs_norm(obs))
+        return self.mean_action(self.student_latent(obs_history), self.obs_norm(obs), self.standup_gate(obs))
+
+    # --- the actor's mean, with the stand-up actor where it is on (not in the paper) ---
+    def standup_gate(self, obs: torch.Tensor) -> Optional[torch.Tensor]:
+        """(N,) bool: the rows of raw o_t whose tilt |g_xy| is above policy.standup_actor_tilt, which the stand-up
+        actor drives; None without one. Projected gravity is in o_t, so the deployed policy switches alike."""
+        if self.standup_actor is None:
+            return None
+        return obs[..., GRAVITY_XY].norm(dim=-1) > self.standup_tilt
+
+    def mean_action(self, z: torch.Tensor, obs_n: torch.Tensor, down: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """π's mean on (z, o_t normalized): the actor's (the paper); with a stand-up actor, its mean on the rows
+        `down` (standup_gate), on the detached z, so that no loss on those rows reaches the encoders or the actor
+        that climbs."""
+        mean = self.actor(z, obs_n)
+        if down is None:
+            return mean
+        return torch.where(down[:, None], self.standup_actor(z.detach(), obs_n), mean)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -235,11 +257,11 @@ def loss_student(agent: Agent, z_s, h_n, z_t, lam: float) -> dict:
     return out
 
 
-def loss_action(agent: Agent, z_s, obs_n, a_t) -> torch.Tensor:
+def loss_action(agent: Agent, z_s, obs_n, a_t, down=None) -> torch.Tensor:
     """Not in the paper (algorithm.lambda_action): L_act = ‖π(zˢ, o_t) − π(zᵗ, o_t)‖², the actor's mean on the
     student latent against its mean on the teacher latent (a_t, detached) over the students' own rows: the latent
     error weighed by what it changes in the action. Only θˢ steps on it (the student optimizer)."""
-    return (agent.actor(z_s, obs_n) - a_t).square().sum(-1).mean()
+    return (agent.mean_action(z_s, obs_n, down) - a_t).square().sum(-1).mean()
 
 
 @torch.no_grad()
@@ -277,6 +299,8 @@ class Rollout:
         self.ref_actions = None                      # not in the paper: (T, N, A) reference actions of HopAids
         self.standup_refs = None                     # not in the paper: (T, N, A) the reference stand-up's
         self.std_offset = None                       # not in the paper: (T, N, 1) log σ added while down (HopAids)
+        self.down = (torch.zeros(T, N, dtype=torch.bool, device=device)   # not in the paper: the stand-up actor's rows
+                     if agent.standup_actor is not None else None)
         self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
 
     def group(self, robots: torch.Tensor, adv: torch.Tensor, returns: torch.Tensor) -> "Group":
@@ -286,7 +310,7 @@ class Rollout:
                      wm_valid=None if self.wm_valid is None else rows(self.wm_valid) > 0,
                      actions=rows(self.actions), mean=rows(self.mean), log_prob=rows(self.log_prob),
                      adv=rows(adv), returns=rows(returns), ref_actions=rows(self.ref_actions),
-                     standup_refs=rows(self.standup_refs), std_offset=rows(self.std_offset))
+                     standup_refs=rows(self.standup_refs), std_offset=rows(self.std_offset), down=rows(self.down))
 
 
 @dataclass(eq=False)
@@ -309,6 +333,7 @@ class Group:
     ref_actions: Optional[torch.Tensor] = None     # not in the paper: HopAids' reference actions
     standup_refs: Optional[torch.Tensor] = None    # not in the paper: the reference stand-up's (standup_ref.py)
     std_offset: Optional[torch.Tensor] = None      # not in the paper: log σ added to the row's (standup_std_scale)
+    down: Optional[torch.Tensor] = None            # not in the paper: bool, the stand-up actor's rows (standup_gate)
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -360,7 +385,8 @@ class DynaWM:
         self.is_student = torch.arange(num_envs, device=self.device) < num_students
         self.env_teacher = (~self.is_student).nonzero().squeeze(1)
         self.env_student = self.is_student.nonzero().squeeze(1)
-        self.params = {"ppo": [*agent.policy_encoder.parameters(), *agent.actor.parameters()],
+        self.params = {"ppo": [*agent.policy_encoder.parameters(), *agent.actor.parameters(),
+                               *(agent.standup_actor.parameters() if agent.standup_actor is not None else [])],
                        "value": list(agent.critic.parameters())}
         lrs = {"ppo": alg["lr_ppo"], "value": alg["lr_ppo"]}
         if agent.world_model is not None:
@@ -385,9 +411,10 @@ class DynaWM:
 
     # ---- collection ----
     def _inputs(self, obs: dict, update_stats: bool) -> tuple:
-        """(o_n, s_n, h_n): the normalized o_t, s_t and o_{t:t-H} of an env observation dict; None where the variant
-        has no network for them (robust: no s_t, rma: no history). update_stats first merges the raw o_t and s_t
-        into the normalizer stats (rsl_rl style)."""
+        """(o_n, s_n, h_n, down): the normalized o_t, s_t and o_{t:t-H} of an env observation dict; None where the
+        variant has no network for them (robust: no s_t, rma: no history); down: the stand-up actor's rows of the raw
+        o_t (None without one). update_stats first merges the raw o_t and s_t into the normalizer stats (rsl_rl
+        style)."""
         ag = self.agent
         o = self._to(obs["obs"])
         if update_stats:
@@ -400,16 +427,17 @@ class DynaWM:
             if update_stats:
                 ag.priv_norm.update(s)
             s_n = ag.priv_norm(s)
-        return o_n, s_n, h_n
+        return o_n, s_n, h_n, ag.standup_gate(o)
 
     @torch.no_grad()
-    def _act_mean(self, o_n, s_n, h_n) -> torch.Tensor:
-        """Mean actions: teachers actor(E_θᵗ(s), o), students actor(E_θˢ(o_hist).detach(), o)."""
+    def _act_mean(self, o_n, s_n, h_n, down=None) -> torch.Tensor:
+        """Mean actions: teachers actor(E_θᵗ(s), o), students actor(E_θˢ(o_hist).detach(), o) (the stand-up
+        actor's on the rows `down`)."""
         ag, t, s = self.agent, self.env_teacher, self.env_student
         mean = torch.empty(o_n.shape[0], ag.actor.log_std.numel(), device=self.device)
-        mean[t] = ag.actor(ag.policy_latent(take(s_n, t), take(h_n, t)), o_n[t])
+        mean[t] = ag.mean_action(ag.policy_latent(take(s_n, t), take(h_n, t)), o_n[t], take(down, t))
         if s.numel():
-            mean[s] = ag.actor(ag.student_encoder(h_n[s]), o_n[s])
+            mean[s] = ag.mean_action(ag.student_encoder(h_n[s]), o_n[s], take(down, s))
         return mean
 
     @torch.no_grad()
@@ -427,8 +455,8 @@ class DynaWM:
         buf.log_std.copy_(log_std)
         buf.timeout_values.zero_()                       # only time-out entries are written below
         for t in range(T):
-            o_n, s_n, h_n = self._inputs(obs, update_stats=True)
-            mean = self._act_mean(o_n, s_n, h_n)
+            o_n, s_n, h_n, down = self._inputs(obs, update_stats=True)
+            mean = self._act_mean(o_n, s_n, h_n, down)
             row_log_std = self.aids.row_log_std(env, buf, t, log_std)     # not in the paper; idle: log_std
             action = mean + row_log_std.exp() * self.aids.exploration_noise(env, mean, t)   # idle: i.i.d. N(0, 1)
             buf.obs[t], buf.mean[t], buf.actions[t] = o_n, mean, action
@@ -438,6 +466,8 @@ class DynaWM:
                 buf.hist[t] = h_n
             if buf.priv is not None:
                 buf.priv[t] = s_n
+            if buf.down is not None:
+                buf.down[t] = down
             buf.terrain_label[t] = env.terrain_label
             executed = self.aids.execute(env, buf, t, action, mix, standup_mix)   # not in the paper; idle: `action`
             obs, reward, done, info = env.step(executed.cpu().numpy())
@@ -452,7 +482,7 @@ class DynaWM:
                 buf.timeout_values[t, i] = ag.final_value(final[i], take(h_n, i))
             if on_step is not None:
                 on_step(obs, reward, done, info)
-        _, s_n, h_n = self._inputs(obs, update_stats=False)
+        _, s_n, h_n, _ = self._inputs(obs, update_stats=False)
         buf.last_values.copy_(ag.value(s_n, h_n))
         return buf, obs
 
@@ -512,7 +542,7 @@ class DynaWM:
         ag, alg = self.agent, self.alg
         log_std = ag.actor.log_std
         mb_z = torch.cat([ag.policy_latent(mb_t.priv, mb_t.hist), mb_s.z_s])      # zᵗ of D^t, zˢ of D^s
-        mb_mean = ag.actor(mb_z, both(mb_t, mb_s, "obs"))
+        mb_mean = ag.mean_action(mb_z, both(mb_t, mb_s, "obs"), both(mb_t, mb_s, "down"))
         offset = both(mb_t, mb_s, "std_offset")        # not in the paper (standup_std_scale); idle: None
         row_log_std = log_std if offset is None else log_std + offset
         log_prob = gaussian_log_prob(both(mb_t, mb_s, "actions"), mb_mean, row_log_std).split([len(mb_t), len(mb_s)])
@@ -538,7 +568,7 @@ class DynaWM:
         actor's means on it, the teacher's actions (L_act, not in the paper: logged, a loss with lambda_action > 0);
         the actor too is fixed from line 14 on."""
         z_t = self.agent.teacher_encoder(D_s.priv)
-        return z_t, self.agent.actor(z_t, D_s.obs)
+        return z_t, self.agent.mean_action(z_t, D_s.obs, D_s.down)
 
     def student_step(self, mb_s: Group) -> dict:
         """Line 16: θˢ (and ξ) ← − β ∇(L_moment + λ·L_mse) (eqs. 8, 9; w/o MT and cts: L_mse alone), plus
@@ -546,11 +576,11 @@ class DynaWM:
         z_s = self.agent.student_encoder(mb_s.hist)                      # zˢ = E_θˢ(o_{t:t-H})
         losses = loss_student(self.agent, z_s, mb_s.hist, mb_s.z_t, self.alg["lambda_mse"])
         if self.alg["lambda_action"] > 0:   # not in the paper (algorithm.lambda_action): the teacher's actions
-            losses["loss_action"] = loss_action(self.agent, z_s, mb_s.obs, mb_s.a_t)
+            losses["loss_action"] = loss_action(self.agent, z_s, mb_s.obs, mb_s.a_t, mb_s.down)
             losses["loss_student"] = losses["loss_student"] + self.alg["lambda_action"] * losses["loss_action"]
         else:                               # the student-teacher action gap, logged in every run
             with torch.no_grad():
-                losses["loss_action"] = loss_action(self.agent, z_s, mb_s.obs, mb_s.a_t)
+                losses["loss_action"] = loss_action(self.agent, z_s, mb_s.obs, mb_s.a_t, mb_s.down)
         self._step("student", "loss_student", losses["loss_student"])
         return {tag: L.item() for tag, L in losses.items()}
 

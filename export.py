@@ -97,6 +97,10 @@ def policy_spec(cfg: dict, ckpt: dict, env, model_xml: str) -> dict:
                   "normalization": "none needed: policy.pt contains the running-mean/std observation "
                                    f"normalizer (clip +-{cfg['policy']['obs_clip']}); feed o_t exactly as below",
                   "trained_with_observation_noise": bool(ec["observation"]["noise"]["enabled"])},
+        "standup_actor": ({"tilt": float(cfg["policy"]["standup_actor_tilt"]),
+                           "rule": "inside policy.pt: where |(projected_gravity x, y)| of o_t is above tilt, a second "
+                                   "actor gives the action (getting up); elsewhere the actor that walks and climbs"}
+                          if cfg["policy"]["standup_actor_tilt"] > 0 else None),
         "observation": {"size": env.num_obs, "pieces": pieces,
                         "value": "each entry is scale * (raw quantity - subtract)"},
         "output": {"name": "action", "shape": [-1, env.num_actions], "dtype": "float32",
@@ -136,22 +140,30 @@ def policy_spec(cfg: dict, ckpt: dict, env, model_xml: str) -> dict:
 
 
 def deployed_module(agent):
-    """nn.Module obs_history (B, H, num_obs) -> action (B, 8): normalizer, student encoder, actor."""
+    """nn.Module obs_history (B, H, num_obs) -> action (B, 8): normalizer, student encoder, actor, and where the
+    checkpoint has one the stand-up actor on the rows tilted above policy.standup_actor_tilt (not in the paper)."""
     import torch
     from torch import nn
+    from dynawm import GRAVITY_XY
 
     class DeployedPolicy(nn.Module):
-        def __init__(self, norm, encoder, actor):
+        def __init__(self, norm, encoder, actor, standup_actor, tilt):
             super().__init__()
-            self.norm, self.encoder, self.actor = norm, encoder, actor
+            self.norm, self.encoder, self.actor, self.standup_actor = norm, encoder, actor, standup_actor
+            self.tilt = tilt
 
         def forward(self, obs_history: torch.Tensor) -> torch.Tensor:
             h = self.norm(obs_history)
             # the current o_t is the newest history row (the env's contract: last row == obs)
-            return self.actor(self.encoder(h), h[:, -1])
+            z, o = self.encoder(h), h[:, -1]
+            if self.standup_actor is None:
+                return self.actor(z, o)
+            down = obs_history[:, -1, GRAVITY_XY].norm(dim=-1) > self.tilt        # raw o_t, as Agent.standup_gate
+            return torch.where(down[:, None], self.standup_actor(z, o), self.actor(z, o))
 
     return DeployedPolicy(copy.deepcopy(agent.obs_norm), copy.deepcopy(agent.student_encoder),
-                          copy.deepcopy(agent.actor)).cpu().float().eval()
+                          copy.deepcopy(agent.actor), copy.deepcopy(agent.standup_actor),
+                          float(agent.standup_tilt)).cpu().float().eval()
 
 
 def export_policy(cfg: dict, agent, ckpt: dict, env, out_dir: str) -> list:

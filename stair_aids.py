@@ -497,7 +497,8 @@ class HopAids:
             window = max(1, int(round(self.alg["standup_sil_window_s"] / env.dt)))
             self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student)
         self.memory.observe(env.is_upright(), env.episode_step == 0, self.lying_down(env),
-                            {"obs": buf.obs[t], "priv": buf.priv[t], "hist": buf.hist[t], "actions": buf.actions[t]})
+                            {"obs": buf.obs[t], "priv": buf.priv[t], "hist": buf.hist[t], "actions": buf.actions[t],
+                             "down": None if buf.down is None else buf.down[t]})
 
     def _standup(self, env) -> StandupReference:
         """The reference stand-up for env's lying states (loaded once per list of states)."""
@@ -516,7 +517,7 @@ class HopAids:
         if not self.imitates or not len(mb_t):
             return {}
         ag, alg, out = self.agent, self.alg, {}
-        mean = ag.actor(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs)
+        mean = ag.mean_action(ag.policy_latent(mb_t.priv, mb_t.hist), mb_t.obs, mb_t.down)
         L_hop_bc = hop_bc_loss(mean, mb_t.ref_actions)
         L_imitate = L_hop_bc
         if alg["hop_bc_anchor"]:
@@ -546,7 +547,8 @@ class HopAids:
     def self_imitation_loss(self, device):
         """L_sil: the mean squared gap between the actor's means and the sampled actions on a draw of
         algorithm.standup_sil_batch rows of the stand-up memory (standup_sil.py); a teacher's row acts on E_θᵗ(s), a
-        student's on its detached zˢ, as in the PPO step. None while the memory is empty."""
+        student's on its detached zˢ, as in the PPO step. With a stand-up actor (policy.standup_actor_tilt) only
+        its rows are imitated, by it alone. None while the memory is empty (or holds none of those rows)."""
         import torch
         mb = self.memory.sample(self.alg["standup_sil_batch"], device)
         if mb is None:
@@ -555,4 +557,9 @@ class HopAids:
         z = ag.policy_latent(mb.get("priv"), mb.get("hist"))
         if st.any():
             z = torch.where(st[:, None], ag.student_encoder(mb["hist"]).detach(), z)
-        return (ag.actor(z, mb["obs"]) - mb["actions"]).square().mean()
+        if ag.standup_actor is None:
+            return (ag.actor(z, mb["obs"]) - mb["actions"]).square().mean()
+        down = mb["down"]
+        if not down.any():
+            return None
+        return (ag.standup_actor(z[down].detach(), mb["obs"][down]) - mb["actions"][down]).square().mean()

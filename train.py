@@ -353,6 +353,7 @@ def set_rng_state(state: dict) -> None:
 NETWORK_KEYS = ("policy.", "algorithm.method", "algorithm.world_model", "algorithm.momentum_target",
                 "algorithm.world_model_sees_action", "env.observation.")
 STUDENT_KEYS = ("policy.student_encoder", "policy.predictor", "env.observation.history_len")
+ADDABLE_KEYS = ("policy.standup_actor_tilt",)    # a resume may add the stand-up actor (a copy of the actor)
 
 
 def flat_items(cfg: dict, prefix: str = ""):
@@ -369,7 +370,7 @@ def check_same_networks(old: dict, new: dict, new_student: bool) -> None:
     mine = dict(flat_items(new))
     for key, value in flat_items(old):
         if key.startswith(NETWORK_KEYS) and not (new_student and key.startswith(STUDENT_KEYS)) \
-                and key in mine and mine[key] != value:
+                and key not in ADDABLE_KEYS and key in mine and mine[key] != value:
             raise ConfigError(f"--resume: the checkpoint has {key}={value!r}, this run {mine[key]!r}; the networks "
                               "cannot change on resume" + (" (--new-env --new-student starts the student afresh)"
                                                            if key.startswith(STUDENT_KEYS) else ""))
@@ -428,11 +429,16 @@ class Run:
             if args.new_student and not self.agent.has_student_group:
                 raise ConfigError(f"--new-student: method {self.agent.method} has no distilled student")
             fresh = checkpoint.STUDENT_NETWORKS if args.new_student else ()
-            checkpoint.load_networks(self.agent, ckpt, skip=fresh)
+            # not in the paper: a stand-up actor the checkpoint lacks starts as a copy of its actor
+            add_standup = self.agent.standup_actor is not None and "standup_actor" not in ckpt["model"]
+            checkpoint.load_networks(self.agent, ckpt, skip=fresh + (("standup_actor",) if add_standup else ()))
+            if add_standup:
+                self.agent.standup_actor.net.load_state_dict(self.agent.actor.net.state_dict())
             if not slim:                                # a slim one fine-tunes: fresh Adam moments, the seed's RNG
-                # Adam moments of the old θˢ, ξ do not fit new ones
+                # Adam moments of the old θˢ, ξ do not fit new ones, nor the old PPO step's a new stand-up actor
+                skip = (("student",) if args.new_student else ()) + (("ppo", "hop_bc") if add_standup else ())
                 restore_optimizers(self.trainer, ckpt["optimizer"], upgrade_config(ckpt["config"])[0]["algorithm"],
-                                   skip=("student",) if args.new_student else ())
+                                   skip=skip)
                 set_rng_state(ckpt["rng"])
             self.start = ckpt["iteration"]
             self.wall_offset = float(ckpt.get("wall_s", 0.0))   # metrics.csv's wall_s continues across resumes

@@ -4,6 +4,7 @@ import glob
 import math
 import os
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -787,3 +788,59 @@ def test_standup_aid_tilt_keeps_the_wide_exploration_off_a_down_robot_that_is_no
     assert torch.allclose(buf.std_offset[:, :, 0], want.expand(buf.std_offset.shape[0], 8))
     spread = ((buf.actions - buf.mean) / buf.log_std.exp()).numpy().std(axis=(0, 2))
     assert 3.0 < spread[0] < 5.0 and spread[5] < 1.5
+
+
+def test_the_standup_actor_drives_the_tilted_rows_and_their_losses_reach_it_alone():
+    """policy.standup_actor_tilt 0.5: of two raw o_t, one tilted |g_xy| = 0.6 (o_t[3:5] = (0.6, 0)) and one at 0.22,
+    only the first is the stand-up actor's; its mean there is that actor's (a constant 1 by its bias), the other
+    row's the actor's; a loss on the tilted row reaches the stand-up actor alone (not θᵗ, not the actor), one on the
+    other row never reaches it."""
+    cfg, ag, tr = make(8, "policy.standup_actor_tilt=0.5")
+    assert "standup_actor" in ag.networks() and not hasattr(ag.standup_actor, "log_std")
+    assert any(p is q for p in tr.params["ppo"] for q in ag.standup_actor.parameters())
+    obs = torch.zeros(2, NUM_OBS)
+    obs[0, 3], obs[1, 3], obs[1, 4] = 0.6, 0.1, 0.2
+    priv = torch.randn(2, NUM_PRIV)
+    assert ag.standup_gate(obs).tolist() == [True, False]
+    with torch.no_grad():
+        ag.standup_actor.net[-1].weight.zero_()
+        ag.standup_actor.net[-1].bias.fill_(1.0)
+        a = ag.act_teacher(priv, obs)
+        plain = ag.actor(ag.teacher_latent(priv), ag.obs_norm(obs))
+    assert torch.equal(a[0], torch.ones(A)) and torch.equal(a[1], plain[1])
+    for row, reaches in ((0, {"standup_actor"}), (1, {"actor", "teacher_encoder"})):
+        ag.zero_grad(set_to_none=True)
+        mean = ag.mean_action(ag.teacher_latent(priv), ag.obs_norm(obs), ag.standup_gate(obs))
+        mean[row].square().sum().backward()
+        for name in ("standup_actor", "actor", "teacher_encoder"):
+            got = any(p.grad is not None and p.grad.abs().sum() > 0 for p in getattr(ag, name).parameters())
+            assert got == (name in reaches), (row, name)
+    # the rollout keeps each row's gate of its raw o_t, and an update runs over both actors
+    env = FakeEnv()
+    obs0 = env.reset()
+    buf, _ = tr.collect(env, obs0)
+    assert torch.equal(buf.down[0], ag.standup_gate(torch.as_tensor(obs0["obs"])))
+    snap = _snapshot(ag.standup_actor)
+    tr.update(buf)
+    assert not _same(ag.standup_actor, snap)
+
+
+def test_the_exported_policy_switches_to_the_standup_actor_as_the_agent_does():
+    """export.deployed_module, traced as policy.pt is: on histories whose newest o_t is tilted 0.9 or 0.1, its actions
+    equal Agent.act_student's, and the tilted rows differ from what the actor alone gives (the switch is traced,
+    not frozen at the example's branch)."""
+    import export
+    cfg, ag, tr = make(8, "policy.standup_actor_tilt=0.5")
+    with torch.no_grad():
+        ag.standup_actor.net[-1].bias.fill_(1.0)
+    hist = torch.randn(4, H, NUM_OBS)
+    hist[:, -1, 3:5] = torch.tensor([[0.9, 0.0], [0.1, 0.0], [0.0, -0.9], [0.05, 0.05]])
+    with warnings.catch_warnings():      # torch 2.x marks TorchScript deprecated (export.py does the same)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        traced = torch.jit.trace(export.deployed_module(ag), torch.zeros(1, H, NUM_OBS))
+    with torch.no_grad():
+        want = ag.act_student(hist, hist[:, -1])
+        alone = ag.actor(ag.student_latent(hist), ag.obs_norm(hist[:, -1]))
+        got = traced(hist)
+    assert torch.allclose(got, want, atol=1e-6)
+    assert [bool((got[i] - alone[i]).abs().max() > 0.1) for i in range(4)] == [True, False, True, False]

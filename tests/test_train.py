@@ -287,6 +287,26 @@ def test_resume_can_switch_on_the_reference_hop_imitation(tmp_path):
     assert 0 < len(ck["optimizer"]["hop_bc"]["param_groups"][0]["params"]) < n_all
 
 
+def test_resume_can_add_the_standup_actor_as_a_copy_of_the_actor(tmp_path, capsys):
+    d = str(tmp_path / "d")
+    assert main_in_process("--iterations", "1", "--run-dir", d) == 0
+    last = os.path.join(d, "checkpoints", "last.pt")
+    old = torch.load(last, weights_only=True)["model"]["actor"]
+    # at α_ppo = 0 nothing moves: the added stand-up actor is the checkpoint's actor, its mean alone (no log_std)
+    assert main_in_process("--resume", last, "--set", "policy.standup_actor_tilt=0.6", "--set", "algorithm.lr_ppo=0.0",
+                           "--set", "algorithm.desired_kl=null", "--iterations", "2", "--run-dir", d) == 0
+    ck = torch.load(last, weights_only=True)
+    added = ck["model"]["standup_actor"]
+    assert set(added) == {k for k in old if k != "log_std"}
+    assert all(torch.equal(added[k], old[k]) for k in added)
+    # a resume cannot drop it: one line naming the network
+    capsys.readouterr()
+    assert main_in_process("--resume", last, "--set", "policy.standup_actor_tilt=0.0", "--iterations", "3",
+                           "--run-dir", d) == 2
+    err = capsys.readouterr().err.strip()
+    assert "standup_actor" in err and len(err.splitlines()) == 1, err
+
+
 def test_new_student_keeps_the_teacher_and_redraws_the_student(tmp_path, capsys):
     last, before, e = two_iterations(tmp_path, capsys)
     longer = ["--set", "env.observation.history_len=7", "--iterations", "3", "--run-dir", e]
