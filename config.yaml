@@ -215,7 +215,7 @@ algorithm:
                               # log-probabilities follow (stair_aids.HopAids.row_log_std)
   standup_noise_hold_s: 0.0   # not in the paper (0 = i.i.d. per step): s a robot that is down holds its exploration
                               # noise before a new draw (stair_aids.HopAids.exploration_noise)
-  standup_aid_tilt: 0.0       # |g_xy| above which a down robot gets standup_std_scale, standup_noise_hold_s and counts
+  standup_aid_tilt: 0.0       # |g_xy| (or upside down) above which a down robot gets standup_std_scale, standup_noise_hold_s and counts
                               # as down for standup_sil_coef (0 = every robot that is down, env.termination's rule)
   standup_sil_coef: 0.0       # not in the paper (0 = off): weight of L_sil, the mean squared gap between the actor's
                               # mean and the actions sampled in segments that got a robot from down to upright, a
@@ -223,7 +223,7 @@ algorithm:
   standup_sil_window_s: 3.0   # s: a segment keeps its last this many seconds before the robot got upright
   standup_sil_capacity: 20000 # rows of the self-imitation memory (first in, first out)
   standup_sil_batch: 1024     # memory rows drawn for each PPO minibatch's L_sil
-  standup_bc_tilt: 0.0        # |g_xy| above which a lying teacher's row is imitated (0 = wherever the reference plays;
+  standup_bc_tilt: 0.0        # |g_xy| (or upside down) above which a lying teacher's row is imitated (0 = wherever the reference plays;
                               # the motions' last keyframes are poses passed through near upright, not stances)
 
 policy:
@@ -244,7 +244,7 @@ policy:
   predictor: [64]             # q_ξ hidden widths, zˢ -> latent (BYOL predictor)
   init_std: 1.0               # initial action std (CTS)
   standup_actor_tilt: 0.0     # not in the paper (0 = off, the paper's one actor): a second actor drives a robot whose
-                              # |g_xy| in o_t is above this (getting up); a resume may add it, as a copy of the actor
+                              # |g_xy| in o_t is above this or who is upside down (getting up); a resume may add it as a copy of the actor
   obs_clip: 5.0               # normalized observations are clipped to +-this
   world_model:
     width: 128                # width of h_i in eq. 6 (and of the resnet / mlp variants)

@@ -31,7 +31,14 @@ from stair_aids import HopAids
 METHODS = ("dynawm", "cts", "rma", "robust")
 NETWORKS = ("obs_norm", "priv_norm", "teacher_encoder", "student_encoder", "target_encoder", "predictor",
             "world_model", "actor", "standup_actor", "critic")
-GRAVITY_XY = slice(3, 5)      # o_t's projected gravity x, y (env.obs_layout: ang_vel 3 | projected_gravity 3 | ...)
+GRAVITY = slice(3, 6)         # o_t's projected gravity (env.obs_layout: ang_vel 3 | projected_gravity 3 | ...)
+
+
+def tilted_rows(obs: torch.Tensor, tilt: float) -> torch.Tensor:
+    """(N,) bool: the rows of raw o_t (..., num_obs) tilted above `tilt`: |g_xy| > tilt, or upside down (g_z > 0),
+    where |g_xy| is small again. The stand-up actor's rows (Agent.standup_gate and the exported policy.pt)."""
+    g = obs[..., GRAVITY]
+    return (g[..., :2].norm(dim=-1) > tilt) | (g[..., 2] > 0)
 
 
 class NonFiniteLoss(RuntimeError):
@@ -160,11 +167,11 @@ class Agent(nn.Module):
 
     # --- the actor's mean, with the stand-up actor where it is on (not in the paper) ---
     def standup_gate(self, obs: torch.Tensor) -> Optional[torch.Tensor]:
-        """(N,) bool: the rows of raw o_t whose tilt |g_xy| is above policy.standup_actor_tilt, which the stand-up
+        """(N,) bool: the rows of raw o_t tilted above policy.standup_actor_tilt (tilted_rows), which the stand-up
         actor drives; None without one. Projected gravity is in o_t, so the deployed policy switches alike."""
         if self.standup_actor is None:
             return None
-        return obs[..., GRAVITY_XY].norm(dim=-1) > self.standup_tilt
+        return tilted_rows(obs, self.standup_tilt)
 
     def mean_action(self, z: torch.Tensor, obs_n: torch.Tensor, down: Optional[torch.Tensor] = None) -> torch.Tensor:
         """π's mean on (z, o_t normalized): the actor's (the paper); with a stand-up actor, its mean on the rows

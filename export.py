@@ -98,8 +98,9 @@ def policy_spec(cfg: dict, ckpt: dict, env, model_xml: str) -> dict:
                                    f"normalizer (clip +-{cfg['policy']['obs_clip']}); feed o_t exactly as below",
                   "trained_with_observation_noise": bool(ec["observation"]["noise"]["enabled"])},
         "standup_actor": ({"tilt": float(cfg["policy"]["standup_actor_tilt"]),
-                           "rule": "inside policy.pt: where |(projected_gravity x, y)| of o_t is above tilt, a second "
-                                   "actor gives the action (getting up); elsewhere the actor that walks and climbs"}
+                           "rule": "inside policy.pt: where |(projected_gravity x, y)| of o_t is above tilt or its z "
+                                   "is above 0 (upside down), a second actor gives the action (getting up); elsewhere "
+                                   "the actor that walks and climbs"}
                           if cfg["policy"]["standup_actor_tilt"] > 0 else None),
         "observation": {"size": env.num_obs, "pieces": pieces,
                         "value": "each entry is scale * (raw quantity - subtract)"},
@@ -144,7 +145,7 @@ def deployed_module(agent):
     checkpoint has one the stand-up actor on the rows tilted above policy.standup_actor_tilt (not in the paper)."""
     import torch
     from torch import nn
-    from dynawm import GRAVITY_XY
+    from dynawm import tilted_rows
 
     class DeployedPolicy(nn.Module):
         def __init__(self, norm, encoder, actor, standup_actor, tilt):
@@ -158,7 +159,7 @@ def deployed_module(agent):
             z, o = self.encoder(h), h[:, -1]
             if self.standup_actor is None:
                 return self.actor(z, o)
-            down = obs_history[:, -1, GRAVITY_XY].norm(dim=-1) > self.tilt        # raw o_t, as Agent.standup_gate
+            down = tilted_rows(obs_history[:, -1], self.tilt)            # on the raw o_t, as Agent.standup_gate
             return torch.where(down[:, None], self.standup_actor(z, o), self.actor(z, o))
 
     return DeployedPolicy(copy.deepcopy(agent.obs_norm), copy.deepcopy(agent.student_encoder),

@@ -26,6 +26,12 @@ if TYPE_CHECKING:                       # type hints only: dynawm.py imports thi
 RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 
 
+def tilted(g: np.ndarray, tilt: float) -> np.ndarray:
+    """(N,) robots whose projected gravity g (N, 3) is tilted above `tilt`: |g_xy| > tilt, or upside down (g_z > 0),
+    where |g_xy| is small again (as dynawm.tilted_rows)."""
+    return (np.linalg.norm(g[:, :2], axis=1) > tilt) | (g[:, 2] > 0)
+
+
 def contact_phase(since_touch: np.ndarray, times) -> np.ndarray:
     """Phase of the contact-cued reference hop (rewards.hop_ref_cue: contact) `since_touch` s after the leading wheel
     touched the riser (NaN: no touch): 0 crouch before times[0], 1 extension before times[1], 2 tuck after, -1 none."""
@@ -413,12 +419,12 @@ class HopAids:
         self.memory = None                                       # StandupMemory, made at the first step it sees
 
     def lying_down(self, env) -> np.ndarray:
-        """(N,) the robots the stand-up aids treat as down: env.down, and with algorithm.standup_aid_tilt > 0 a tilt
-        |g_xy| above it too, so that a climber whose base touches a riser's nosing is left alone."""
+        """(N,) the robots the stand-up aids treat as down: env.down, and with algorithm.standup_aid_tilt > 0 tilted
+        above it too (`tilted`), so that a climber whose base touches a riser's nosing is left alone."""
         tilt = self.alg["standup_aid_tilt"]
         if tilt <= 0:
             return env.down
-        return env.down & (np.linalg.norm(env.projected_gravity[:, :2], axis=1) > tilt)
+        return env.down & tilted(env.projected_gravity, tilt)
 
     def row_log_std(self, env, buf: Rollout, t: int, log_std: torch.Tensor) -> torch.Tensor:
         """log σ of the rollout's action sample at step t: the actor's (the paper), or with
@@ -483,8 +489,8 @@ class HopAids:
             ref = torch.as_tensor(self._standup(env).actions_for(env.start_state, env.episode_step, env.stood_up),
                                   device=action.device).float()
             if buf.standup_refs is not None:     # imitated only while clearly lying (algorithm.standup_bc_tilt)
-                lying = torch.as_tensor(np.linalg.norm(env.projected_gravity[:, :2], axis=1)
-                                        > self.alg["standup_bc_tilt"], device=action.device)
+                lying = torch.as_tensor(tilted(env.projected_gravity, self.alg["standup_bc_tilt"]),
+                                        device=action.device)
                 buf.standup_refs[t] = torch.where(lying[:, None], ref, torch.full_like(ref, float("nan")))
             if standup_mix:
                 executed = torch.where(torch.isnan(ref), executed, (1 - standup_mix) * executed + standup_mix * ref)

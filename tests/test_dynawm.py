@@ -621,7 +621,7 @@ def test_collect_mixes_the_reference_standup_where_it_plays(tmp_path):
         moved[coef] = (after - before).mean().item()
     assert moved[100.0] > moved[0.0] + 0.05
     # algorithm.standup_bc_tilt: a robot tilted less than it (0.5 < 0.7) is not imitated
-    LyingEnv.projected_gravity = np.tile([0.5, 0.0, 0.87], (8, 1))
+    LyingEnv.projected_gravity = np.tile([0.5, 0.0, -0.87], (8, 1))   # upright side up
     cfg, ag, tr = make(8, "algorithm.standup_bc_coef=1.0", f"algorithm.standup_ref={path}",
                        "algorithm.standup_bc_tilt=0.7")
     env = LyingEnv()
@@ -774,17 +774,19 @@ def test_standup_self_imitation_pulls_the_mean_toward_the_actions_that_got_a_rob
 
 
 def test_standup_aid_tilt_keeps_the_wide_exploration_off_a_down_robot_that_is_not_lying():
-    """algorithm.standup_aid_tilt 0.7 with standup_std_scale 4: robots 0 and 5 are both down, robot 0 lying on its side
-    (|g_xy| = 1) and robot 5 upright with a base contact (|g_xy| = 0.2); only robot 0 samples with σ x 4."""
+    """algorithm.standup_aid_tilt 0.7 with standup_std_scale 4: robots 0, 5 and 6 are down, robot 0 lying on its side
+    (|g_xy| = 1), robot 5 upright with a base contact (|g_xy| = 0.2), robot 6 upside down (|g_xy| = 0.2, g_z > 0);
+    robots 0 and 6 sample with σ x 4."""
     class DownEnv(FakeEnv):
         dt = 0.02
-        down = np.array([True, False, False, False, False, True, False, False])
+        down = np.array([True, False, False, False, False, True, True, False])
         projected_gravity = np.tile([0.2, 0.0, -0.98], (8, 1))
         projected_gravity[0] = [0.0, 1.0, 0.0]
+        projected_gravity[6] = [0.2, 0.0, 0.98]
 
     cfg, ag, tr = make(8, "algorithm.standup_std_scale=4.0", "algorithm.standup_aid_tilt=0.7")
     buf, _ = tr.collect(DownEnv(), DownEnv().reset())
-    want = torch.tensor([np.log(4.0)] + [0.0] * 7, dtype=torch.float32)
+    want = torch.tensor([np.log(4.0)] + [0.0] * 5 + [np.log(4.0), 0.0], dtype=torch.float32)
     assert torch.allclose(buf.std_offset[:, :, 0], want.expand(buf.std_offset.shape[0], 8))
     spread = ((buf.actions - buf.mean) / buf.log_std.exp()).numpy().std(axis=(0, 2))
     assert 3.0 < spread[0] < 5.0 and spread[5] < 1.5
@@ -794,14 +796,16 @@ def test_the_standup_actor_drives_the_tilted_rows_and_their_losses_reach_it_alon
     """policy.standup_actor_tilt 0.5: of two raw o_t, one tilted |g_xy| = 0.6 (o_t[3:5] = (0.6, 0)) and one at 0.22,
     only the first is the stand-up actor's; its mean there is that actor's (a constant 1 by its bias), the other
     row's the actor's; a loss on the tilted row reaches the stand-up actor alone (not θᵗ, not the actor), one on the
-    other row never reaches it."""
+    other row never reaches it. A robot upside down (g = (0.05, 0, 0.99): |g_xy| small again) is the stand-up
+    actor's too."""
     cfg, ag, tr = make(8, "policy.standup_actor_tilt=0.5")
     assert "standup_actor" in ag.networks() and not hasattr(ag.standup_actor, "log_std")
     assert any(p is q for p in tr.params["ppo"] for q in ag.standup_actor.parameters())
-    obs = torch.zeros(2, NUM_OBS)
-    obs[0, 3], obs[1, 3], obs[1, 4] = 0.6, 0.1, 0.2
+    obs = torch.zeros(3, NUM_OBS)
+    obs[:, 3:6] = torch.tensor([[0.6, 0.0, -0.8], [0.1, 0.2, -0.97], [0.05, 0.0, 0.99]])
+    assert ag.standup_gate(obs).tolist() == [True, False, True]
+    obs = obs[:2]
     priv = torch.randn(2, NUM_PRIV)
-    assert ag.standup_gate(obs).tolist() == [True, False]
     with torch.no_grad():
         ag.standup_actor.net[-1].weight.zero_()
         ag.standup_actor.net[-1].bias.fill_(1.0)
@@ -834,7 +838,7 @@ def test_the_exported_policy_switches_to_the_standup_actor_as_the_agent_does():
     with torch.no_grad():
         ag.standup_actor.net[-1].bias.fill_(1.0)
     hist = torch.randn(4, H, NUM_OBS)
-    hist[:, -1, 3:5] = torch.tensor([[0.9, 0.0], [0.1, 0.0], [0.0, -0.9], [0.05, 0.05]])
+    hist[:, -1, 3:6] = torch.tensor([[0.9, 0.0, -0.4], [0.1, 0.0, -0.99], [0.0, -0.9, -0.4], [0.05, 0.05, -0.99]])
     with warnings.catch_warnings():      # torch 2.x marks TorchScript deprecated (export.py does the same)
         warnings.simplefilter("ignore", DeprecationWarning)
         traced = torch.jit.trace(export.deployed_module(ag), torch.zeros(1, H, NUM_OBS))
