@@ -241,6 +241,7 @@ LEGACY_VALUES = {
     "algorithm.standup_sil_coef": 0.0,        # no self-imitation of stand-ups
     "algorithm.standup_aid_tilt": 0.0,        # the stand-up aids on every robot that is down
     "policy.standup_actor_tilt": 0.0,         # one actor
+    "env.rewards.orientation_past_horizontal": False,   # Table III's ||g_xy|| upside down too
     "algorithm.standup_sil_window_s": CURRENT,    # unused when the term weighs 0
     "algorithm.standup_sil_capacity": CURRENT,
     "algorithm.standup_sil_batch": CURRENT,

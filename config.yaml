@@ -102,6 +102,8 @@ env:
     tracking_coef: 8.3        # 1/(m/s)^2 in exp(-8.3 ||v - v_cmd||^2)
     upright_gate: none        # not in the paper (none): tracking | all (every term but orientation) paid x max(0, -g_z),
                               # nothing to a robot lying down (lying otherwise pays: docs/experiments.md#lying-pays)
+    orientation_past_horizontal: false   # not in the paper (false = Table III's ||g_xy||): upside down (g_z > 0) the
+                              # orientation term is 2 - ||g_xy||, so it grows to 180 deg instead of falling past 90
     feet_distance_target: 0.28   # m
     hip_rate_threshold: 0.05  # rad
     air_time_min: 0.15        # s, stairs_air_time pays flight beyond this per touchdown

@@ -22,7 +22,12 @@ class TableIIIRewards:
         return np.exp(-self.cfg["rewards"]["tracking_coef"] * np.square(self.base_ang_vel[:, 2] - self.commands[:, 1]))
 
     def _reward_orientation(self):
-        return np.linalg.norm(self.projected_gravity[:, :2], axis=1)     # ||g_xy||_2, not squared (Table III)
+        tilt = np.linalg.norm(self.projected_gravity[:, :2], axis=1)     # ||g_xy||_2, not squared (Table III)
+        # Table III's term is small again upside down, where a robot that fell pays less than on its side; not in
+        # the paper (env.rewards.orientation_past_horizontal): 2 - ||g_xy|| there, growing with the angle to 180 deg
+        if self.cfg["rewards"]["orientation_past_horizontal"]:
+            tilt = np.where(self.projected_gravity[:, 2] > 0, 2.0 - tilt, tilt)
+        return tilt
 
     def _reward_torques(self):
         return np.sum(np.square(self.torques), axis=1)

@@ -69,6 +69,14 @@ def test_reward_terms_on_hand_built_state():
     assert e._reward_tracking_ang_vel() == pytest.approx([math.exp(-8.3 * 0.04), 1.0])
     e.projected_gravity = np.array([[0.6, 0.0, -0.8], [0.0, 0.0, -1.0]])
     assert e._reward_orientation() == pytest.approx([0.6, 0.0])
+    # upside down, ||g_xy|| is small again; env.rewards.orientation_past_horizontal makes it 2 - ||g_xy|| there
+    e.projected_gravity = np.array([[0.6, 0.0, 0.8], [0.0, 0.0, 1.0]])
+    assert e._reward_orientation() == pytest.approx([0.6, 0.0])
+    e.cfg["rewards"]["orientation_past_horizontal"] = True
+    assert e._reward_orientation() == pytest.approx([1.4, 2.0])
+    e.projected_gravity = np.array([[0.6, 0.0, -0.8], [0.0, 0.0, -1.0]])
+    assert e._reward_orientation() == pytest.approx([0.6, 0.0])
+    e.cfg["rewards"]["orientation_past_horizontal"] = False
     e.wheel_pos_b = np.array([[[0, 0.15, 0], [0, -0.15, 0]], [[0, 0.14, 0], [0, -0.14, 0]]])
     assert e._reward_feet_distance() == pytest.approx([0.02, 0.0])
     q = np.tile(e.default_joint_pos, (2, 1))
