@@ -57,6 +57,11 @@ def test_layout_sizes():
     assert e.num_privileged == sum(s for _, s in e.privileged_layout) == 30 + 3 + 1 + 17 * 11 + 6 + 9
     assert o["obs"].shape == (4, 30) and o["privileged"].shape == (4, e.num_privileged)
     assert o["obs_history"].shape == (4, e.history_len, 30)
+    # the stand-up actor's rule reads projected gravity at o_t[3:6] (dynawm.GRAVITY): it must be there
+    from dynawm import GRAVITY
+    names = [n for n, size in e.obs_layout for _ in range(size)]
+    assert names[GRAVITY] == ["projected_gravity"] * 3
+    assert np.allclose(o["obs"][:, GRAVITY], e.projected_gravity, atol=0.2)   # the same, up to observation noise
 
 
 def test_reward_terms_on_hand_built_state():
