@@ -107,10 +107,11 @@ class Agent(nn.Module):
             self.world_model = WorldModel(self.wm_kind, wm_in, num_privileged,
                                           pol["world_model"]["width"], pol["world_model"]["num_blocks"])
         self.actor = Actor(lat, num_obs, pol["actor"], num_actions, act, pol["init_std"])         # θ, std
-        # not in the paper (policy.standup_actor_tilt > 0): a second actor for a robot tilted above the tilt, so that
-        # learning to get up does not move the actor that climbs (docs/choices.md#standup-actor)
+        # not in the paper (policy.standup_actor_tilt > 0): a second actor, with a σ of its own, for a robot tilted
+        # above the tilt, so that learning to get up does not move the actor that climbs (docs/choices.md#standup-actor)
         self.standup_tilt = pol["standup_actor_tilt"]
-        self.standup_actor = Actor(lat, num_obs, pol["actor"], num_actions, act, None) if self.standup_tilt > 0 else None
+        self.standup_actor = (Actor(lat, num_obs, pol["actor"], num_actions, act, pol["init_std"])
+                              if self.standup_tilt > 0 else None)
         critic_in = num_obs * history_len if self.ppo_on_history else num_privileged
         self.critic = Critic(critic_in, pol["critic"], act)                                       # φ
 
@@ -181,6 +182,12 @@ class Agent(nn.Module):
         if down is None:
             return mean
         return torch.where(down[:, None], self.standup_actor(z.detach(), obs_n), mean)
+
+    def row_log_std(self, down: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """log σ of π: the actor's (A,); with a stand-up actor, (N, A) its own on the rows `down`."""
+        if down is None:
+            return self.actor.log_std
+        return torch.where(down[:, None], self.standup_actor.log_std, self.actor.log_std)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -303,6 +310,7 @@ class Rollout:
         self.timeout_values = z(T, N)                # V(s_final) at time-out steps, else 0
         self.last_values = z(N)
         self.log_std = z(num_actions)                # std is state independent and fixed during collection
+        self.standup_log_std = z(num_actions) if agent.standup_actor is not None else None   # not in the paper
         self.ref_actions = None                      # not in the paper: (T, N, A) reference actions of HopAids
         self.standup_refs = None                     # not in the paper: (T, N, A) the reference stand-up's
         self.std_offset = None                       # not in the paper: (T, N, 1) log σ added while down (HopAids)
@@ -458,12 +466,14 @@ class DynaWM:
         """
         ag, T = self.agent, self.alg["num_steps"]
         buf = buf or Rollout(ag, T, env.num_envs, env.num_actions, self.device)
-        log_std = ag.actor.log_std.detach()
-        buf.log_std.copy_(log_std)
+        buf.log_std.copy_(ag.actor.log_std.detach())
+        if buf.standup_log_std is not None:
+            buf.standup_log_std.copy_(ag.standup_actor.log_std.detach())
         buf.timeout_values.zero_()                       # only time-out entries are written below
         for t in range(T):
             o_n, s_n, h_n, down = self._inputs(obs, update_stats=True)
             mean = self._act_mean(o_n, s_n, h_n, down)
+            log_std = ag.row_log_std(down).detach()
             row_log_std = self.aids.row_log_std(env, buf, t, log_std)     # not in the paper; idle: log_std
             action = mean + row_log_std.exp() * self.aids.exploration_noise(env, mean, t)   # idle: i.i.d. N(0, 1)
             buf.obs[t], buf.mean[t], buf.actions[t] = o_n, mean, action
@@ -504,7 +514,7 @@ class DynaWM:
         for epoch in range(alg["num_epochs"]):
             for mb_t, mb_s in minibatches(alg["num_minibatches"], D_t, D_s):
                 logs.add(self.world_model_step(mb_t, mb_s))        # lines 8-9: ϖ = (θᵗ, ω) on L_pred (eq. 5)
-                logs.add(self.ppo_step(mb_t, mb_s, buf.log_std))   # lines 10-11: ϑ = (θᵗ, θ) on L^{ppo,t} + L^{ppo,s}
+                logs.add(self.ppo_step(mb_t, mb_s, buf))           # lines 10-11: ϑ = (θᵗ, θ) on L^{ppo,t} + L^{ppo,s}
                 logs.add(self.value_step(mb_t, mb_s))              # line 12: φ on L^value (eq. 3)
                 logs.add(self.aids.imitation_step(mb_t))           # not in the paper (HopAids); idle: nothing
 
@@ -542,20 +552,25 @@ class DynaWM:
         self._step("wm", "loss_pred", L_pred)
         return {"loss_pred": L_pred.item()}
 
-    def ppo_step(self, mb_t: Group, mb_s: Group, old_log_std: torch.Tensor) -> dict:
+    def ppo_step(self, mb_t: Group, mb_s: Group, buf: Rollout) -> dict:
         """Lines 10-11: ϑ = (θᵗ, θ) ← ϑ − α_ppo ∇(L^{ppo,t} + L^{ppo,s} − entropy bonus) (eq. 2), each group's term
         averaged over its own rows (a group with no rows in this minibatch adds none); students act on the detached
-        zˢ. α_ppo first follows this minibatch's KL (_adapt_lr)."""
+        zˢ. α_ppo first follows this minibatch's KL (_adapt_lr); π_old's σ is the rollout's (`buf`)."""
         ag, alg = self.agent, self.alg
-        log_std = ag.actor.log_std
+        mb_down = both(mb_t, mb_s, "down")           # not in the paper (the stand-up actor's rows); idle: None
+        log_std = ag.row_log_std(mb_down)
+        old_log_std = buf.log_std if mb_down is None else torch.where(mb_down[:, None], buf.standup_log_std,
+                                                                      buf.log_std)
         mb_z = torch.cat([ag.policy_latent(mb_t.priv, mb_t.hist), mb_s.z_s])      # zᵗ of D^t, zˢ of D^s
-        mb_mean = ag.mean_action(mb_z, both(mb_t, mb_s, "obs"), both(mb_t, mb_s, "down"))
+        mb_mean = ag.mean_action(mb_z, both(mb_t, mb_s, "obs"), mb_down)
         offset = both(mb_t, mb_s, "std_offset")        # not in the paper (standup_std_scale); idle: None
         row_log_std = log_std if offset is None else log_std + offset
         log_prob = gaussian_log_prob(both(mb_t, mb_s, "actions"), mb_mean, row_log_std).split([len(mb_t), len(mb_s)])
         L_ppo = {tag: ppo_clip_loss(lp, mb.log_prob, mb.adv, alg["clip_eps"])
                  for tag, lp, mb in (("loss_ppo_t", log_prob[0], mb_t), ("loss_ppo_s", log_prob[1], mb_s)) if len(mb)}
-        entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
+        entropy = (ag.actor.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
+        if ag.standup_actor is not None:             # the stand-up actor's σ, with the same bonus
+            entropy = entropy + (ag.standup_actor.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
         kl = gaussian_kl(both(mb_t, mb_s, "mean"), old_log_std, mb_mean, log_std)
         self._adapt_lr(kl)
         L_standup, extra = self.aids.standup_term(mb_mean[:len(mb_t)], mb_t)    # not in the paper; idle: 0

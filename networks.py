@@ -120,10 +120,9 @@ def student_encoder(pol: dict, num_obs: int, history_len: int, latent_dim: int) 
 
 
 class Actor(nn.Module):
-    """π_θ(a | z, o_t): Gaussian with a state-independent learned std (CTS/rsl_rl style); init_std None: the mean
-    alone (the stand-up actor, which samples with the actor's σ)."""
+    """π_θ(a | z, o_t): Gaussian with a state-independent learned std (CTS/rsl_rl style)."""
 
-    def __init__(self, latent_dim: int, num_obs: int, hidden: list, num_actions: int, act: str, init_std):
+    def __init__(self, latent_dim: int, num_obs: int, hidden: list, num_actions: int, act: str, init_std: float):
         super().__init__()
         self.net = mlp(latent_dim + num_obs, hidden, num_actions, act)
         # Not in the paper (a choice): a last layer scaled by 0.01, so that the first actions stay near the default
@@ -131,8 +130,7 @@ class Actor(nn.Module):
         with torch.no_grad():
             self.net[-1].weight.mul_(0.01)
             self.net[-1].bias.zero_()
-        if init_std is not None:
-            self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
+        self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
 
     def forward(self, z: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Mean action."""

@@ -433,7 +433,7 @@ class Run:
             add_standup = self.agent.standup_actor is not None and "standup_actor" not in ckpt["model"]
             checkpoint.load_networks(self.agent, ckpt, skip=fresh + (("standup_actor",) if add_standup else ()))
             if add_standup:
-                self.agent.standup_actor.net.load_state_dict(self.agent.actor.net.state_dict())
+                self.agent.standup_actor.load_state_dict(self.agent.actor.state_dict())
             if not slim:                                # a slim one fine-tunes: fresh Adam moments, the seed's RNG
                 # Adam moments of the old θˢ, ξ do not fit new ones, nor the old PPO step's a new stand-up actor
                 skip = (("student",) if args.new_student else ()) + (("ppo", "hop_bc") if add_standup else ())

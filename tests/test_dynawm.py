@@ -701,7 +701,7 @@ def test_a_robot_that_is_down_samples_with_standup_std_scale_and_ppo_scores_that
     expected = D.gaussian_log_prob(buf.actions, buf.mean, buf.log_std + offset)
     assert torch.allclose(buf.log_prob, expected, atol=1e-5)
     D_t, D_s = tr.datasets(buf)
-    out = tr.ppo_step(D_t, D_s, buf.log_std)
+    out = tr.ppo_step(D_t, D_s, buf)
     assert out["loss_ppo_t"] == pytest.approx(-D_t.adv.mean().item(), abs=1e-5)
     assert out["loss_ppo_s"] == pytest.approx(-D_s.adv.mean().item(), abs=1e-5)
 
@@ -797,9 +797,9 @@ def test_the_standup_actor_drives_the_tilted_rows_and_their_losses_reach_it_alon
     only the first is the stand-up actor's; its mean there is that actor's (a constant 1 by its bias), the other
     row's the actor's; a loss on the tilted row reaches the stand-up actor alone (not θᵗ, not the actor), one on the
     other row never reaches it. A robot upside down (g = (0.05, 0, 0.99): |g_xy| small again) is the stand-up
-    actor's too."""
+    actor's too. Its rows sample with its own σ."""
     cfg, ag, tr = make(8, "policy.standup_actor_tilt=0.5")
-    assert "standup_actor" in ag.networks() and not hasattr(ag.standup_actor, "log_std")
+    assert "standup_actor" in ag.networks()
     assert any(p is q for p in tr.params["ppo"] for q in ag.standup_actor.parameters())
     obs = torch.zeros(3, NUM_OBS)
     obs[:, 3:6] = torch.tensor([[0.6, 0.0, -0.8], [0.1, 0.2, -0.97], [0.05, 0.0, 0.99]])
@@ -827,6 +827,13 @@ def test_the_standup_actor_drives_the_tilted_rows_and_their_losses_reach_it_alon
     snap = _snapshot(ag.standup_actor)
     tr.update(buf)
     assert not _same(ag.standup_actor, snap)
+    # its rows sample with its own σ, and their log-probabilities are that Gaussian's
+    with torch.no_grad():
+        ag.standup_actor.log_std.fill_(math.log(3.0))
+    buf, _ = tr.collect(env, env.reset())
+    assert buf.down.any() and (~buf.down).any()
+    row_log_std = torch.where(buf.down[..., None], torch.tensor(math.log(3.0)), buf.log_std)
+    assert torch.allclose(buf.log_prob, D.gaussian_log_prob(buf.actions, buf.mean, row_log_std), atol=1e-5)
 
 
 def test_the_exported_policy_switches_to_the_standup_actor_as_the_agent_does():

@@ -292,12 +292,12 @@ def test_resume_can_add_the_standup_actor_as_a_copy_of_the_actor(tmp_path, capsy
     assert main_in_process("--iterations", "1", "--run-dir", d) == 0
     last = os.path.join(d, "checkpoints", "last.pt")
     old = torch.load(last, weights_only=True)["model"]["actor"]
-    # at α_ppo = 0 nothing moves: the added stand-up actor is the checkpoint's actor, its mean alone (no log_std)
+    # at α_ppo = 0 nothing moves: the added stand-up actor is the checkpoint's actor, its σ too
     assert main_in_process("--resume", last, "--set", "policy.standup_actor_tilt=0.6", "--set", "algorithm.lr_ppo=0.0",
                            "--set", "algorithm.desired_kl=null", "--iterations", "2", "--run-dir", d) == 0
     ck = torch.load(last, weights_only=True)
     added = ck["model"]["standup_actor"]
-    assert set(added) == {k for k in old if k != "log_std"}
+    assert set(added) == set(old) and "log_std" in added
     assert all(torch.equal(added[k], old[k]) for k in added)
     # a resume cannot drop it: one line naming the network
     capsys.readouterr()
