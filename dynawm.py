@@ -617,6 +617,8 @@ class DynaWM:
         if "wm" in self.optimizers:
             out["lr_wm_teacher_encoder"] = self.optimizers["wm"].param_groups[0]["lr"]
         out["action_std"] = self.agent.actor.log_std.exp().mean().item()
+        if self.agent.standup_actor is not None:
+            out["standup_action_std"] = self.agent.standup_actor.log_std.exp().mean().item()
         return out
 
     def _step(self, name: str, tag: str, loss: torch.Tensor) -> None:

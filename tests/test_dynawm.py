@@ -825,8 +825,9 @@ def test_the_standup_actor_drives_the_tilted_rows_and_their_losses_reach_it_alon
     buf, _ = tr.collect(env, obs0)
     assert torch.equal(buf.down[0], ag.standup_gate(torch.as_tensor(obs0["obs"])))
     snap = _snapshot(ag.standup_actor)
-    tr.update(buf)
+    logs = tr.update(buf)
     assert not _same(ag.standup_actor, snap)
+    assert logs["standup_action_std"] == pytest.approx(ag.standup_actor.log_std.exp().mean().item())
     # its rows sample with its own σ, and their log-probabilities are that Gaussian's
     with torch.no_grad():
         ag.standup_actor.log_std.fill_(math.log(3.0))
