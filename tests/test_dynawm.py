@@ -793,11 +793,11 @@ def test_standup_aid_tilt_keeps_the_wide_exploration_off_a_down_robot_that_is_no
 
 
 def test_the_standup_actor_drives_the_tilted_rows_and_their_losses_reach_it_alone():
-    """policy.standup_actor_tilt 0.5: of two raw o_t, one tilted |g_xy| = 0.6 (o_t[3:5] = (0.6, 0)) and one at 0.22,
-    only the first is the stand-up actor's; its mean there is that actor's (a constant 1 by its bias), the other
-    row's the actor's; a loss on the tilted row reaches the stand-up actor alone (not θᵗ, not the actor), one on the
-    other row never reaches it. A robot upside down (g = (0.05, 0, 0.99): |g_xy| small again) is the stand-up
-    actor's too. Its rows sample with its own σ."""
+    """policy.standup_actor_tilt 0.5: of raw o_t tilted |g_xy| = 0.6 (o_t[3:6] = (0.6, 0, -0.8)), at 0.22, and upside
+    down (g = (0.05, 0, 0.99): |g_xy| small again), the first and the last are the stand-up actor's. On the first
+    two: its mean there is that actor's (a constant 1 by its bias), the other row's the actor's; a loss on the tilted
+    row reaches the stand-up actor alone (not θᵗ, not the actor), one on the other row never reaches it. Its rows
+    sample with its own σ."""
     cfg, ag, tr = make(8, "policy.standup_actor_tilt=0.5")
     assert "standup_actor" in ag.networks()
     assert any(p is q for p in tr.params["ppo"] for q in ag.standup_actor.parameters())
