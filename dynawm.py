@@ -26,7 +26,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from networks import Actor, Critic, Encoder, RunningNorm, WorldModel, mlp, student_encoder, WORLD_MODELS
-from stair_aids import HopAids
+from stair_aids import HopAids, tilted
 
 METHODS = ("dynawm", "cts", "rma", "robust")
 NETWORKS = ("obs_norm", "priv_norm", "teacher_encoder", "student_encoder", "target_encoder", "predictor",
@@ -35,10 +35,18 @@ GRAVITY = slice(3, 6)         # o_t's projected gravity (env.obs_layout: ang_vel
 
 
 def tilted_rows(obs: torch.Tensor, tilt: float) -> torch.Tensor:
-    """(N,) bool: the rows of raw o_t (..., num_obs) tilted above `tilt`: |g_xy| > tilt, or upside down (g_z > 0),
-    where |g_xy| is small again. The stand-up actor's rows (Agent.standup_gate and the exported policy.pt)."""
-    g = obs[..., GRAVITY]
-    return (g[..., :2].norm(dim=-1) > tilt) | (g[..., 2] > 0)
+    """(N,) bool: the rows of raw o_t (..., num_obs) tilted above `tilt` (stair_aids.tilted, the aids' rule): the
+    stand-up actor's rows (Agent.standup_gate and the exported policy.pt)."""
+    return tilted(obs[..., GRAVITY], tilt)
+
+
+def switched_mean(actor: nn.Module, standup_actor: Optional[nn.Module], z, obs_n, down) -> torch.Tensor:
+    """The actor's mean on (z, o_t normalized), or where `down` (not None) the stand-up actor's on the detached z
+    (Agent.mean_action and the exported policy.pt)."""
+    mean = actor(z, obs_n)
+    if down is None:
+        return mean
+    return torch.where(down[:, None], standup_actor(z.detach(), obs_n), mean)
 
 
 class NonFiniteLoss(RuntimeError):
@@ -178,10 +186,7 @@ class Agent(nn.Module):
         """π's mean on (z, o_t normalized): the actor's (the paper); with a stand-up actor, its mean on the rows
         `down` (standup_gate), on the detached z, so that no loss on those rows reaches the encoders or the actor
         that climbs."""
-        mean = self.actor(z, obs_n)
-        if down is None:
-            return mean
-        return torch.where(down[:, None], self.standup_actor(z.detach(), obs_n), mean)
+        return switched_mean(self.actor, self.standup_actor, z, obs_n, down)
 
     def row_log_std(self, down: Optional[torch.Tensor] = None) -> torch.Tensor:
         """log σ of π: the actor's (A,); with a stand-up actor, (N, A) its own on the rows `down`."""
@@ -317,6 +322,12 @@ class Rollout:
         self.down = (torch.zeros(T, N, dtype=torch.bool, device=device)   # not in the paper: the stand-up actor's rows
                      if agent.standup_actor is not None else None)
         self.terrain_label = np.zeros((T, N), dtype=np.float32)   # for the PC-correlation hook of train.py
+
+    def old_log_std(self, down: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """π_old's log σ: the actor's (A,); with a stand-up actor, (N, A) its own on the rows `down`."""
+        if down is None:
+            return self.log_std
+        return torch.where(down[:, None], self.standup_log_std, self.log_std)
 
     def group(self, robots: torch.Tensor, adv: torch.Tensor, returns: torch.Tensor) -> "Group":
         """The rows of `robots` (indices), flattened time-major to (T·n, ...), with their Â and R̂."""
@@ -558,9 +569,7 @@ class DynaWM:
         zˢ. α_ppo first follows this minibatch's KL (_adapt_lr); π_old's σ is the rollout's (`buf`)."""
         ag, alg = self.agent, self.alg
         mb_down = both(mb_t, mb_s, "down")           # not in the paper (the stand-up actor's rows); idle: None
-        log_std = ag.row_log_std(mb_down)
-        old_log_std = buf.log_std if mb_down is None else torch.where(mb_down[:, None], buf.standup_log_std,
-                                                                      buf.log_std)
+        log_std, old_log_std = ag.row_log_std(mb_down), buf.old_log_std(mb_down)
         mb_z = torch.cat([ag.policy_latent(mb_t.priv, mb_t.hist), mb_s.z_s])      # zᵗ of D^t, zˢ of D^s
         mb_mean = ag.mean_action(mb_z, both(mb_t, mb_s, "obs"), mb_down)
         offset = both(mb_t, mb_s, "std_offset")        # not in the paper (standup_std_scale); idle: None

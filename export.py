@@ -145,7 +145,7 @@ def deployed_module(agent):
     checkpoint has one the stand-up actor on the rows tilted above policy.standup_actor_tilt (not in the paper)."""
     import torch
     from torch import nn
-    from dynawm import tilted_rows
+    from dynawm import switched_mean, tilted_rows
 
     class DeployedPolicy(nn.Module):
         def __init__(self, norm, encoder, actor, standup_actor, tilt):
@@ -156,11 +156,8 @@ def deployed_module(agent):
         def forward(self, obs_history: torch.Tensor) -> torch.Tensor:
             h = self.norm(obs_history)
             # the current o_t is the newest history row (the env's contract: last row == obs)
-            z, o = self.encoder(h), h[:, -1]
-            if self.standup_actor is None:
-                return self.actor(z, o)
-            down = tilted_rows(obs_history[:, -1], self.tilt)            # on the raw o_t, as Agent.standup_gate
-            return torch.where(down[:, None], self.standup_actor(z, o), self.actor(z, o))
+            down = None if self.standup_actor is None else tilted_rows(obs_history[:, -1], self.tilt)   # raw o_t
+            return switched_mean(self.actor, self.standup_actor, self.encoder(h), h[:, -1], down)
 
     return DeployedPolicy(copy.deepcopy(agent.obs_norm), copy.deepcopy(agent.student_encoder),
                           copy.deepcopy(agent.actor), copy.deepcopy(agent.standup_actor),

@@ -26,10 +26,10 @@ if TYPE_CHECKING:                       # type hints only: dynawm.py imports thi
 RISER_SAMPLE = 0.01                     # m between the terrain samples of riser_distance
 
 
-def tilted(g: np.ndarray, tilt: float) -> np.ndarray:
-    """(N,) robots whose projected gravity g (N, 3) is tilted above `tilt`: |g_xy| > tilt, or upside down (g_z > 0),
-    where |g_xy| is small again (as dynawm.tilted_rows)."""
-    return (np.linalg.norm(g[:, :2], axis=1) > tilt) | (g[:, 2] > 0)
+def tilted(g, tilt: float):
+    """(...,) bool: projected gravity g (..., 3) tilted above `tilt`: |g_xy| > tilt, or upside down (g_z > 0), where
+    |g_xy| is small again. On numpy arrays (the aids) and torch tensors alike (dynawm.tilted_rows, policy.pt)."""
+    return (g[..., 0] ** 2 + g[..., 1] ** 2 > tilt ** 2) | (g[..., 2] > 0)
 
 
 def contact_phase(since_touch: np.ndarray, times) -> np.ndarray:
