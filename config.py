@@ -61,7 +61,7 @@ BOUNDS = {
                                         "standup_sil_window_s")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
                                            "standup_bc_coef", "standup_blend_s", "standup_noise_hold_s",
-                                           "standup_sil_coef",
+                                           "standup_sil_coef", "standup_sil_max_s",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
                                            "lr_hop_bc")},
     **{f"algorithm.{k}": _ONE_UP for k in ("num_epochs", "num_minibatches", "student_minibatches", "student_every",
@@ -243,6 +243,7 @@ LEGACY_VALUES = {
     "policy.standup_actor_tilt": 0.0,         # one actor
     "env.rewards.orientation_past_horizontal": False,   # Table III's ||g_xy|| upside down too
     "algorithm.standup_sil_window_s": CURRENT,    # unused when the term weighs 0
+    "algorithm.standup_sil_max_s": CURRENT,
     "algorithm.standup_sil_capacity": CURRENT,
     "algorithm.standup_sil_batch": CURRENT,
 }

@@ -501,7 +501,9 @@ class HopAids:
         if self.memory is None:
             from standup_sil import StandupMemory       # torch at import: env.py imports this file without it
             window = max(1, int(round(self.alg["standup_sil_window_s"] / env.dt)))
-            self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student)
+            max_len = int(round(self.alg["standup_sil_max_s"] / env.dt))
+            self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student,
+                                        max_len)
         self.memory.observe(env.is_upright(), env.episode_step == 0, self.lying_down(env),
                             {"obs": buf.obs[t], "priv": buf.priv[t], "hist": buf.hist[t], "actions": buf.actions[t],
                              "down": None if buf.down is None else buf.down[t]})
@@ -547,7 +549,9 @@ class HopAids:
             L_sil = self.self_imitation_loss(mean_t.device)
             if L_sil is not None:
                 term = term + self.alg["standup_sil_coef"] * L_sil
-                logs.update(loss_standup_sil=L_sil.item(), standup_sil_rows=float(self.memory.size))
+                m = self.memory
+                logs.update(loss_standup_sil=L_sil.item(), standup_sil_rows=float(m.size),
+                            standup_sil_kept=m.segments / max(1, m.segments + m.too_slow))
         return term, logs
 
     def self_imitation_loss(self, device):

@@ -10,7 +10,9 @@ the samples found (docs/experiments.md#standup-sil).
 
 A segment is a robot's steps from its first step down (HopAids.lying_down) until it is upright again, the last
 `window` of them kept; then its rows go into a first-in first-out memory of `capacity` rows. A new episode drops the
-segment. The steps before the fall are not in it: on the stairs a crouching climber is not upright (its base is low),
+segment, and so does a stand-up that took more than `max_len` steps from the first step down (0 = none is too slow):
+algorithm.standup_sil_max_s keeps the fast stand-ups alone, where a slow one may have rocked through several
+attempts whose actions an MSE averages (docs/choices.md#standup-sil). The steps before the fall are not in it: on the stairs a crouching climber is not upright (its base is low),
 and a segment from the last upright step held the failed hop that ended in the fall
 (docs/experiments.md#standup-lanes). The memory is not saved in a checkpoint: a resumed run
 starts with an empty one (docs/choices.md#standup-sil).
@@ -26,14 +28,14 @@ class StandupMemory:
     """The rollout-side bookkeeping and the memory of upright-ending segments; `observe` once a control step (from
     HopAids.execute), `sample` in the PPO step."""
 
-    def __init__(self, num_envs: int, window: int, capacity: int, is_student: torch.Tensor):
-        self.N, self.window, self.capacity = num_envs, window, capacity
+    def __init__(self, num_envs: int, window: int, capacity: int, is_student: torch.Tensor, max_len: int = 0):
+        self.N, self.window, self.capacity, self.max_len = num_envs, window, capacity, max_len
         self.is_student = is_student.cpu()
         self.ring = None                                    # {field: (N, window, ...)}, allocated at the first row
         self.length = np.zeros(num_envs, np.int64)          # rows written into the segment (may exceed window)
         self.was_down = np.zeros(num_envs, bool)
         self.memory, self.size, self.head = None, 0, 0      # {field: (capacity, ...)}, FIFO
-        self.segments = 0                                   # segments stored so far
+        self.segments, self.too_slow = 0, 0                 # segments stored, and dropped for max_len, so far
 
     def observe(self, upright: np.ndarray, new_episode: np.ndarray, down: np.ndarray, rows: dict) -> None:
         """One control step. upright, new_episode, down: (N,) of the state the action is taken in (a new episode:
@@ -58,6 +60,9 @@ class StandupMemory:
         self.length[write] += 1
 
     def _store(self, i: int) -> None:
+        if self.max_len and self.length[i] > self.max_len:
+            self.too_slow += 1
+            return
         n = int(min(self.length[i], self.window))
         order = (np.arange(self.length[i] - n, self.length[i]) % self.window)      # oldest first
         if n > self.capacity:

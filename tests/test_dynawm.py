@@ -735,6 +735,23 @@ def test_the_standup_memory_keeps_the_last_window_of_segments_that_went_from_dow
     assert set(batch["actions"][:, 0].tolist()) <= {20.0, 30.0, 40.0, 50.0, 33.0, 43.0} and batch["obs"].shape == (50, 2)
 
 
+def test_the_standup_memory_drops_a_stand_up_slower_than_its_limit():
+    """algorithm.standup_sil_max_s as max_len = 3 steps: robot 0 is down for 5 steps before it is upright (too slow,
+    dropped and counted), robot 1 for 2 (kept: its two rows); robot 1 then rocks through 3 steps down, not past the
+    limit, so that segment is kept as well."""
+    from standup_sil import StandupMemory
+    mem = StandupMemory(2, window=4, capacity=10, is_student=torch.tensor([False, False]), max_len=3)
+    downs = [[True, True], [True, True], [True, False], [True, False], [True, False], [False, False],
+             [False, True], [False, True], [False, True], [False, False]]
+    for t, down in enumerate(downs):
+        upright = [not d for d in down]
+        upright[0] = t >= 5
+        mem.observe(np.array(upright), np.array([t == 0] * 2), np.array(down),
+                    {"actions": torch.tensor([[10.0 * t], [10.0 * t + 1]])})
+    assert (mem.segments, mem.too_slow, mem.size) == (2, 1, 5)
+    assert mem.memory["actions"][:5, 0].tolist() == [1.0, 11.0, 61.0, 71.0, 81.0]
+
+
 def test_standup_self_imitation_pulls_the_mean_toward_the_actions_that_got_a_robot_up():
     """algorithm.standup_sil_coef: robot 3 (a teacher) is down for the first 12 steps of a rollout and upright from
     step 12; its sampled actions of those steps enter the memory, and in the next update L_sil pulls its means there:
