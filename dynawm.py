@@ -123,6 +123,12 @@ class Agent(nn.Module):
         critic_in = num_obs * history_len if self.ppo_on_history else num_privileged
         self.critic = Critic(critic_in, pol["critic"], act)                                       # φ
 
+    def add_standup_actor(self, tilt: float) -> None:
+        """Not in the paper: give a one-actor Agent its stand-up actor (policy.standup_actor_tilt), a copy of the
+        actor and its σ, as a schedule's later stage adds it (docs/choices.md#standup-actor); the trainer is built
+        after it."""
+        self.standup_tilt, self.standup_actor = tilt, copy.deepcopy(self.actor)
+
     @property
     def has_student_group(self) -> bool:
         """CTS student robots exist (dynawm, cts); rma and robust train a single PPO group."""

@@ -13,6 +13,8 @@ STAGE_KEYS = {"name", "until", "set", "new_env"}
 # what a stage after the first may not change: the networks' shapes, the robot count and groups, the run itself
 FROZEN_AFTER_START = ("runner.", "policy.", "algorithm.method", "algorithm.world_model", "algorithm.momentum_target",
                       "algorithm.student_every", "algorithm.num_steps", "env.observation.", "schedules.")
+# ... but for the stand-up actor, which a later stage (or a resume) may add as a copy of the actor (not in the paper)
+ADDABLE = ("policy.standup_actor_tilt",)
 
 
 def stages_of(cfg: dict) -> list:
@@ -53,7 +55,7 @@ def stages_of(cfg: dict) -> list:
         if i > 0:
             for item in st["set"]:
                 key = item.split("=", 1)[0].strip()
-                if key.startswith(FROZEN_AFTER_START) or key + "." in FROZEN_AFTER_START:
+                if (key.startswith(FROZEN_AFTER_START) or key + "." in FROZEN_AFTER_START) and key not in ADDABLE:
                     raise ConfigError(f"{where}: '{key}' can only be set in the first stage (it fixes the "
                                       "networks, the robots or the run)")
         checked.append(st)

@@ -154,6 +154,11 @@ def resolve_schedule(base: dict, overrides: list) -> tuple:
         if k and not stages[k]["new_env"] and cfg["env"]["terrain"] != configs[k - 1]["env"]["terrain"]:
             raise ConfigError(f"schedules.{base['runner']['schedule']}[{k}] ({stages[k]['name']}) changes "
                               "env.terrain: the robots cannot carry over to another terrain, set new_env: true")
+        tilt = [c["policy"]["standup_actor_tilt"] for c in configs[k - 1:k + 1]]
+        if k and tilt[0] > 0 and tilt[1] != tilt[0]:
+            raise ConfigError(f"schedules.{base['runner']['schedule']}[{k}] ({stages[k]['name']}) sets "
+                              f"policy.standup_actor_tilt={tilt[1]!r} after {tilt[0]!r}: a later stage may add the "
+                              "stand-up actor, not change or drop it")
     return stages, configs, schedule.total_iterations(configs[-1], stages)
 
 
@@ -353,7 +358,7 @@ def set_rng_state(state: dict) -> None:
 NETWORK_KEYS = ("policy.", "algorithm.method", "algorithm.world_model", "algorithm.momentum_target",
                 "algorithm.world_model_sees_action", "env.observation.")
 STUDENT_KEYS = ("policy.student_encoder", "policy.predictor", "env.observation.history_len")
-ADDABLE_KEYS = ("policy.standup_actor_tilt",)    # a resume may add the stand-up actor (a copy of the actor)
+ADDABLE_KEYS = schedule.ADDABLE                  # a resume may add the stand-up actor (a copy of the actor)
 
 
 def flat_items(cfg: dict, prefix: str = ""):
@@ -432,7 +437,7 @@ class Run:
             # not in the paper: a stand-up actor the checkpoint lacks starts as a copy of its actor
             add_standup = self.agent.standup_actor is not None and "standup_actor" not in ckpt["model"]
             checkpoint.load_networks(self.agent, ckpt, skip=fresh + (("standup_actor",) if add_standup else ()))
-            if add_standup:
+            if add_standup:                             # in place: the trainer's optimizers hold its parameters
                 self.agent.standup_actor.load_state_dict(self.agent.actor.state_dict())
             if not slim:                                # a slim one fine-tunes: fresh Adam moments, the seed's RNG
                 # Adam moments of the old θˢ, ξ do not fit new ones, nor the old PPO step's a new stand-up actor
@@ -505,8 +510,13 @@ class Run:
             env.load_state_dict(old_env.state_dict())
             self.obs = env.get_observations()
         states = {name: opt.state_dict() for name, opt in self.trainer.optimizers.items()}
+        tilt = self.cfg["policy"]["standup_actor_tilt"]
+        add_standup = tilt > 0 and self.agent.standup_actor is None     # not in the paper: the stand-up actor
+        if add_standup:
+            self.agent.add_standup_actor(tilt)
         self.trainer = dynawm.DynaWM(self.agent, self.cfg, env.num_envs, self.device)
-        restore_optimizers(self.trainer, states, old_alg)
+        # the PPO step's Adam moments do not fit its new parameter list (as on a resume that adds it)
+        restore_optimizers(self.trainer, states, old_alg, skip=("ppo", "hop_bc") if add_standup else ())
         self.env = env
         del old_env
 

@@ -126,7 +126,34 @@ BAD_SCHEDULES = [
     ([{"name": "a b", "until": 2, "new_env": False, "set": []}],
      "schedules.tiny[0] (a b): name must be a unique word"),
     ([], "schedules.tiny must be a non-empty list of stages"),
+    ([{"name": "a", "until": 2, "new_env": False, "set": ["policy.standup_actor_tilt=0.6"]},
+      {"name": "b", "until": 4, "new_env": False, "set": ["policy.standup_actor_tilt=0.5"]}],
+     "schedules.tiny[1] (b) sets policy.standup_actor_tilt=0.5 after 0.6: a later stage may add the stand-up actor, "
+     "not change or drop it"),
 ]
+
+
+def test_a_later_stage_adds_the_standup_actor_as_a_copy_of_the_actor_and_a_resume_across_it_is_exact(tmp_path):
+    """Stage b adds the stand-up actor (policy.standup_actor_tilt, not in the paper). With α_ppo = 0 nothing moves
+    the actors, so at the end it is still stage a's actor; with training on, a run stopped at a's end and resumed
+    from stage_a.pt into b ends with the weights of the uninterrupted run."""
+    add = [{"name": "a", "until": 2, "new_env": False, "set": ["env.terrain.mode=flat"]},
+           {"name": "b", "until": 4, "new_env": False, "set": ["policy.standup_actor_tilt=0.6"]}]
+    config = write_config(tmp_path, add)
+    still = str(tmp_path / "still")
+    assert run_in_process(config, "--set", "algorithm.lr_ppo=0.0", "--set", "algorithm.desired_kl=null",
+                          "--run-dir", still) == 0
+    a, end = load(still, "stage_a.pt"), load(still, "last.pt")
+    assert "standup_actor" not in a["model"] and end["config"]["policy"]["standup_actor_tilt"] == 0.6
+    assert all(torch.equal(end["model"]["standup_actor"][k], a["model"]["actor"][k]) for k in a["model"]["actor"])
+    full, part = str(tmp_path / "full"), str(tmp_path / "part")
+    assert run_in_process(config, "--run-dir", full) == 0
+    assert run_in_process(config, "--iterations", "2", "--run-dir", part) == 0
+    assert run_in_process(config, "--resume", os.path.join(part, "checkpoints", "stage_a.pt"), "--iterations", "4",
+                          "--run-dir", part) == 0
+    f, p, fa = load(full, "last.pt"), load(part, "last.pt"), load(full, "stage_a.pt")
+    assert same_weights(f, p)       # and its σ trained in b (the entropy bonus counts it)
+    assert not torch.equal(f["model"]["standup_actor"]["log_std"], fa["model"]["actor"]["log_std"])
 
 
 @pytest.mark.parametrize("stages,message", BAD_SCHEDULES)
