@@ -290,7 +290,8 @@ runner:
 # (previous until, until]; at its start its `set` overrides (--set syntax, cumulative over the stages, the run's own
 # --set on top) apply, and the env is rebuilt from the new config: new_env true resets every robot (a terrain
 # change), false carries the robots over. Networks, optimizers, normalizers and the iteration count go on.
-# Only the first stage may set runner.*, policy.*, env.observation.* or the method keys.
+# Only the first stage may set runner.*, policy.*, env.observation.* or the method keys (a later stage may add the
+# stand-up actor, policy.standup_actor_tilt from 0: docs/choices.md#standup-actor).
 schedules:
   paper:                      # the paper's setup alone (§IV-A curriculum, Table III rewards, no stair aids)
     - {name: curriculum, until: 1500, new_env: false, set: []}
