@@ -56,7 +56,7 @@ _UNIT, _POS, _NONNEG, _ONE_UP = (0.0, 1.0, True, True), (0.0, None, False, None)
 BOUNDS = {
     **{f"algorithm.{k}": _UNIT for k in ("tau", "gamma", "gae_lambda", "hop_mix", "hop_mix_gate",
                                          "standup_mix", "standup_mix_gate", "standup_bc_tilt",
-                                         "standup_aid_tilt")},
+                                         "standup_aid_tilt", "standup_sil_fastest")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl", "standup_std_scale",
                                         "standup_sil_window_s")},
     **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
@@ -244,6 +244,7 @@ LEGACY_VALUES = {
     "env.rewards.orientation_past_horizontal": False,   # Table III's ||g_xy|| upside down too
     "algorithm.standup_sil_window_s": CURRENT,    # unused when the term weighs 0
     "algorithm.standup_sil_max_s": CURRENT,
+    "algorithm.standup_sil_fastest": CURRENT,
     "algorithm.standup_sil_capacity": CURRENT,
     "algorithm.standup_sil_batch": CURRENT,
 }

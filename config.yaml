@@ -225,6 +225,8 @@ algorithm:
   standup_sil_window_s: 3.0   # s: a segment keeps its last this many seconds before the robot got upright
   standup_sil_max_s: 0.0      # s: a segment whose robot took longer from its first step down to upright is dropped
                               # (0 = none is dropped)
+  standup_sil_fastest: 1.0    # share of each lying kind's stand-ups kept, the fastest of its last 256 (1 = all;
+                              # stair_aids.lying_kind: front, back, either side, upside down)
   standup_sil_capacity: 20000 # rows of the self-imitation memory (first in, first out)
   standup_sil_batch: 1024     # memory rows drawn for each PPO minibatch's L_sil
   standup_bc_tilt: 0.0        # |g_xy| (or upside down) above which a lying teacher's row is imitated (0 = wherever the reference plays;

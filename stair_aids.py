@@ -32,6 +32,15 @@ def tilted(g, tilt: float):
     return (g[..., 0] ** 2 + g[..., 1] ** 2 > tilt ** 2) | (g[..., 2] > 0)
 
 
+def lying_kind(g: np.ndarray) -> np.ndarray:
+    """(N,) int: which way a robot lies, from projected gravity g (N, 3): 0 / 1 gravity mostly along -x / +x of the
+    base, 2 / 3 along -y / +y, 4 upside down (g_z > 0). The classes of §IV-A's four lying states and a roll-over,
+    for the self-imitation's fastest share per kind (algorithm.standup_sil_fastest)."""
+    along_y = np.abs(g[:, 1]) > np.abs(g[:, 0])
+    kind = 2 * along_y + (np.where(along_y, g[:, 1], g[:, 0]) > 0)
+    return np.where(g[:, 2] > 0, 4, kind)
+
+
 def contact_phase(since_touch: np.ndarray, times) -> np.ndarray:
     """Phase of the contact-cued reference hop (rewards.hop_ref_cue: contact) `since_touch` s after the leading wheel
     touched the riser (NaN: no touch): 0 crouch before times[0], 1 extension before times[1], 2 tuck after, -1 none."""
@@ -503,10 +512,11 @@ class HopAids:
             window = max(1, int(round(self.alg["standup_sil_window_s"] / env.dt)))
             max_len = int(round(self.alg["standup_sil_max_s"] / env.dt))
             self.memory = StandupMemory(env.num_envs, window, self.alg["standup_sil_capacity"], self.is_student,
-                                        max_len)
+                                        max_len, self.alg["standup_sil_fastest"])
         self.memory.observe(env.is_upright(), env.episode_step == 0, self.lying_down(env),
                             {"obs": buf.obs[t], "priv": buf.priv[t], "hist": buf.hist[t], "actions": buf.actions[t],
-                             "down": None if buf.down is None else buf.down[t]})
+                             "down": None if buf.down is None else buf.down[t]},
+                            kind=lying_kind(env.projected_gravity) if self.alg["standup_sil_fastest"] < 1 else None)
 
     def _standup(self, env) -> StandupReference:
         """The reference stand-up for env's lying states (loaded once per list of states)."""

@@ -12,24 +12,34 @@ A segment is a robot's steps from its first step down (HopAids.lying_down) until
 `window` of them kept; then its rows go into a first-in first-out memory of `capacity` rows. A new episode drops the
 segment, and so does a stand-up that took more than `max_len` steps from the first step down (0 = none is too slow):
 algorithm.standup_sil_max_s keeps the fast stand-ups alone, where a slow one may have rocked through several
-attempts whose actions an MSE averages (docs/choices.md#standup-sil). The steps before the fall are not in it: on the stairs a crouching climber is not upright (its base is low),
-and a segment from the last upright step held the failed hop that ended in the fall
-(docs/experiments.md#standup-lanes). The memory is not saved in a checkpoint: a resumed run
-starts with an empty one (docs/choices.md#standup-sil).
+attempts whose actions an MSE averages (docs/choices.md#standup-sil). With `fastest` < 1 a segment is kept only if
+its duration is within that share of the last `RECENT` stand-ups of its kind (stair_aids.lying_kind at its first
+step down): the fastest of each lying state, so that the one state whose stand-ups are quickest does not fill the
+memory alone (algorithm.standup_sil_fastest). The steps before the fall are not in it: on the stairs a crouching
+climber is not upright (its base is low), and a segment from the last upright step held the failed hop that ended in
+the fall (docs/experiments.md#standup-lanes). The memory is not saved in a checkpoint: a resumed run starts with an
+empty one (docs/choices.md#standup-sil).
 """
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 import torch
+
+RECENT = 256        # stand-ups of each kind whose durations set its fastest share's limit
 
 
 class StandupMemory:
     """The rollout-side bookkeeping and the memory of upright-ending segments; `observe` once a control step (from
     HopAids.execute), `sample` in the PPO step."""
 
-    def __init__(self, num_envs: int, window: int, capacity: int, is_student: torch.Tensor, max_len: int = 0):
-        self.N, self.window, self.capacity, self.max_len = num_envs, window, capacity, max_len
+    def __init__(self, num_envs: int, window: int, capacity: int, is_student: torch.Tensor, max_len: int = 0,
+                 fastest: float = 1.0):
+        self.N, self.window, self.capacity, self.max_len, self.fastest = num_envs, window, capacity, max_len, fastest
+        self.kind = np.zeros(num_envs, np.int64)            # how the robot lay at its segment's first step down
+        self.recent = {}                                    # kind -> durations of its last RECENT stand-ups
         self.is_student = is_student.cpu()
         self.ring = None                                    # {field: (N, window, ...)}, allocated at the first row
         self.length = np.zeros(num_envs, np.int64)          # rows written into the segment (may exceed window)
@@ -37,12 +47,13 @@ class StandupMemory:
         self.memory, self.size, self.head = None, 0, 0      # {field: (capacity, ...)}, FIFO
         self.segments, self.too_slow = 0, 0                 # segments stored, and dropped for max_len, so far
 
-    def observe(self, upright: np.ndarray, new_episode: np.ndarray, down: np.ndarray, rows: dict) -> None:
+    def observe(self, upright: np.ndarray, new_episode: np.ndarray, down: np.ndarray, rows: dict,
+                kind: np.ndarray | None = None) -> None:
         """One control step. upright, new_episode, down: (N,) of the state the action is taken in (a new episode:
         the robot was reset since the last step; down: env.down); rows: {field: (N, ...)} the inputs and the sampled
-        action of this step (None: a variant without that input). First closes the segments that reached upright
-        (stored where one held a step down) and drops those of new episodes; then writes this step's row for every
-        robot that has been down since it was last upright."""
+        action of this step (None: a variant without that input); kind: (N,) how each robot lies (None: one kind).
+        First closes the segments that reached upright (stored where one held a step down) and drops those of new
+        episodes; then writes this step's row for every robot that has been down since it was last upright."""
         rows = {k: v.detach().cpu() for k, v in rows.items() if v is not None}
         if self.ring is None:
             self.ring = {k: v.new_zeros(self.N, self.window, *v.shape[1:]) for k, v in rows.items()}
@@ -52,7 +63,10 @@ class StandupMemory:
             self._store(i)
         end = upright | new_episode
         self.length[end], self.was_down[end] = 0, False
-        self.was_down |= down & ~upright
+        starts = down & ~upright & ~self.was_down
+        if kind is not None:
+            self.kind[starts] = kind[starts]
+        self.was_down |= starts
         write = np.flatnonzero(self.was_down)
         slot = torch.from_numpy(self.length[write] % self.window)
         for k, v in rows.items():
@@ -60,7 +74,7 @@ class StandupMemory:
         self.length[write] += 1
 
     def _store(self, i: int) -> None:
-        if self.max_len and self.length[i] > self.max_len:
+        if self.max_len and self.length[i] > self.max_len or not self._among_fastest(i):
             self.too_slow += 1
             return
         n = int(min(self.length[i], self.window))
@@ -73,6 +87,14 @@ class StandupMemory:
         self.memory["is_student"][at] = bool(self.is_student[i])
         self.head, self.size = int((self.head + n) % self.capacity), min(self.capacity, self.size + n)
         self.segments += 1
+
+    def _among_fastest(self, i: int) -> bool:
+        """Robot i's stand-up is within the fastest share of the last RECENT of its kind (itself counted)."""
+        if self.fastest >= 1:
+            return True
+        recent = self.recent.setdefault(int(self.kind[i]), deque(maxlen=RECENT))
+        recent.append(int(self.length[i]))
+        return self.length[i] <= np.quantile(np.fromiter(recent, float), self.fastest)
 
     def sample(self, n: int, device) -> dict | None:
         """n rows drawn uniformly from the memory (with replacement), on `device`; None while it is empty."""

@@ -752,6 +752,27 @@ def test_the_standup_memory_drops_a_stand_up_slower_than_its_limit():
     assert mem.memory["actions"][:5, 0].tolist() == [1.0, 11.0, 61.0, 71.0, 81.0]
 
 
+def test_the_standup_memory_keeps_the_fastest_share_of_each_lying_kind():
+    """algorithm.standup_sil_fastest = 0.5: four robots go down at step 0 and are upright after 2, 4, 6 and 3 steps.
+    Stored in the order they get up, each against the median of its kind's stand-ups so far (itself counted). Kinds
+    [0, 0, 1, 1]: robot 0 (2 ≤ 2) kept, robot 3 (3 ≤ 3) kept, robot 1 (4 > median(2, 4) = 3) and robot 2
+    (6 > 4.5) dropped. One kind for all: robot 3 is measured against robot 0's quicker stand-up (3 > 2.5), dropped.
+    And stair_aids.lying_kind on hand-built gravity: on the front (-x), back (+x), sides (∓y), upside down."""
+    from standup_sil import StandupMemory
+    from stair_aids import lying_kind
+    g = np.array([[-0.9, 0.1, -0.2], [0.95, -0.2, -0.1], [0.1, -0.9, -0.3], [0.2, 0.8, -0.4], [0.5, 0.1, 0.6]])
+    assert lying_kind(g).tolist() == [0, 1, 2, 3, 4]
+    ups = [2, 4, 6, 3]
+    for kinds, stored, kept in (([0, 0, 1, 1], 2, [0.0, 10.0, 3.0, 13.0, 23.0]), ([0, 0, 0, 0], 1, [0.0, 10.0])):
+        mem = StandupMemory(4, window=8, capacity=20, is_student=torch.zeros(4, dtype=torch.bool), fastest=0.5)
+        for t in range(7):
+            upright = np.array([t >= u for u in ups])
+            mem.observe(upright, np.array([t == 0] * 4), ~upright,
+                        {"actions": torch.tensor([[10.0 * t + i] for i in range(4)])}, kind=np.array(kinds))
+        assert (mem.segments, mem.too_slow) == (stored, 4 - stored)
+        assert mem.memory["actions"][:mem.size, 0].tolist() == kept
+
+
 def test_standup_self_imitation_pulls_the_mean_toward_the_actions_that_got_a_robot_up():
     """algorithm.standup_sil_coef: robot 3 (a teacher) is down for the first 12 steps of a rollout and upright from
     step 12; its sampled actions of those steps enter the memory, and in the next update L_sil pulls its means there:
