@@ -33,7 +33,8 @@ env:
     height_margin: 0.03       # m, spawn this far above the terrain (a fallen start: its lowest point)
     fallen_prob: 0.25         # §IV-A: share of resets that start lying down in one of fallen_states (the paper gives
                               # none; docs/choices.md#fallen-starts); 0 = every robot starts upright
-    fallen_states: [front, back, left, right]   # §IV-A "front, down, or lying on either side" (docs/choices.md)
+    fallen_states: [front, back, left, right]   # §IV-A "front, down, or lying on either side" (docs/choices.md);
+                              # upside_down (wheels up) may be added, not in the paper
     fallen_offset: 0.3        # rad, uniform +- perturbation of a fallen start's roll and pitch (§IV-A's "pose offset")
     fallen_on_lanes: true     # false (not in the paper): in terrain.mode stairs only the flat field's robots start lying
   terrain:

@@ -1,7 +1,9 @@
 """§IV-A's fallen starts: "the robot's initial base pose was randomized across four states—front, down, or lying on
 either side—with an additional pose offset applied as perturbation."
 
-Read as: on its front, on its back, on its left side, on its right side (docs/choices.md#fallen-starts). env.py draws a
+Read as: on its front, on its back, on its left side, on its right side (docs/choices.md#fallen-starts). A fifth,
+`upside_down` (wheels up), is not in the paper: a training config may add it to env.init.fallen_states, for the robots
+that roll over while getting up; the stand-up test keeps the paper's four (report.PROTOCOL). env.py draws a
 reset's start state here, poses the base, and lays the posed robot on the ground; a fall is then recoverable through
 env.termination.down_time_s (env.WheelLeggedEnv._terminated).
 """
@@ -14,7 +16,7 @@ from robot import quat_from_euler
 
 # (roll, pitch) of the base in rad, before the pose offset and the spawn yaw
 FALLEN_STATES = {"front": (0.0, np.pi / 2), "back": (0.0, -np.pi / 2), "left": (-np.pi / 2, 0.0),
-                 "right": (np.pi / 2, 0.0)}
+                 "right": (np.pi / 2, 0.0), "upside_down": (np.pi, 0.0)}
 REACH = 0.7       # m: a lying robot's legs and wheels reach 0.6 m from its base; the ground under it is probed this far
 
 

@@ -45,7 +45,7 @@ def cases(tmp, ckpt):
             ("1.5", "env.init.fallen_prob=1.5: must lie in [0.0, 1.0]"),
             ("abc", "env.init.fallen_prob='abc': expected a number"))],
         ("train.py", [*TINY, "--set", "env.init.fallen_states=[front,sideways]", "--run-dir", fresh],
-         "env.init.fallen_states=['front', 'sideways']: expected a non-empty list of front, back, left, right"),
+         "env.init.fallen_states=['front', 'sideways']: expected a non-empty list of front, back, left, right, upside_down"),
         ("train.py", [*TINY, "--iterations", "0", "--run-dir", fresh], "--iterations must be a positive integer, got 0"),
         ("train.py", [*TINY, "--iterations", "1", "--run-dir", os.path.join(a_file, "run")], "a_file is a file, not a folder"),
         ("train.py", ["--plot", os.path.dirname(os.path.dirname(ckpt)), "--out", os.path.join(a_file, "c.png")],

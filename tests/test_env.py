@@ -719,7 +719,8 @@ def test_hop_probe_starts_from_a_saved_hop_and_decodes_it_back(tmp_path):
 FALLEN = ("env.init.fallen_prob=1.0", "env.init.fallen_offset=0.0", "env.randomization.enabled=false",
           "env.observation.noise.enabled=false")
 # projected gravity (base frame) of each state: on its front the nose (+x) points down, on its left side +y does
-GRAVITY_OF = {"front": (1.0, 0.0, 0.0), "back": (-1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0), "right": (0.0, -1.0, 0.0)}
+GRAVITY_OF = {"front": (1.0, 0.0, 0.0), "back": (-1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0), "right": (0.0, -1.0, 0.0),
+              "upside_down": (0.0, 0.0, 1.0)}     # not in the paper: a training-only fifth state, wheels up
 
 
 def _contacts_now(e, i):
