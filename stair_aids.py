@@ -33,9 +33,10 @@ def tilted(g, tilt: float):
 
 
 def lying_kind(g: np.ndarray) -> np.ndarray:
-    """(N,) int: which way a robot lies, from projected gravity g (N, 3): 0 / 1 gravity mostly along -x / +x of the
-    base, 2 / 3 along -y / +y, 4 upside down (g_z > 0). The classes of §IV-A's four lying states and a roll-over,
-    for the self-imitation's fastest share per kind (algorithm.standup_sil_fastest)."""
+    """(N,) int: which way a robot lies, from projected gravity g (N, 3) in the base frame: gravity mostly along
+    -x (0, on its back), +x (1, on its front), -y (2, its right side), +y (3, its left side), or upside down (4,
+    g_z > 0): §IV-A's four lying states and a roll-over, for the self-imitation's fastest share per kind
+    (algorithm.standup_sil_fastest)."""
     along_y = np.abs(g[:, 1]) > np.abs(g[:, 0])
     kind = 2 * along_y + (np.where(along_y, g[:, 1], g[:, 0]) > 0)
     return np.where(g[:, 2] > 0, 4, kind)

@@ -45,7 +45,7 @@ class StandupMemory:
         self.length = np.zeros(num_envs, np.int64)          # rows written into the segment (may exceed window)
         self.was_down = np.zeros(num_envs, bool)
         self.memory, self.size, self.head = None, 0, 0      # {field: (capacity, ...)}, FIFO
-        self.segments, self.too_slow = 0, 0                 # segments stored, and dropped for max_len, so far
+        self.segments, self.too_slow = 0, 0                 # segments stored, and dropped as too slow, so far
 
     def observe(self, upright: np.ndarray, new_episode: np.ndarray, down: np.ndarray, rows: dict,
                 kind: np.ndarray | None = None) -> None:

@@ -757,7 +757,8 @@ def test_the_standup_memory_keeps_the_fastest_share_of_each_lying_kind():
     Stored in the order they get up, each against the median of its kind's stand-ups so far (itself counted). Kinds
     [0, 0, 1, 1]: robot 0 (2 ≤ 2) kept, robot 3 (3 ≤ 3) kept, robot 1 (4 > median(2, 4) = 3) and robot 2
     (6 > 4.5) dropped. One kind for all: robot 3 is measured against robot 0's quicker stand-up (3 > 2.5), dropped.
-    And stair_aids.lying_kind on hand-built gravity: on the front (-x), back (+x), sides (∓y), upside down."""
+    And stair_aids.lying_kind on hand-built gravity (base frame): on its back (-x), front (+x), right (-y) and left
+    (+y) side, upside down; the signs are those of the fallen starts (test_env.GRAVITY_OF)."""
     from standup_sil import StandupMemory
     from stair_aids import lying_kind
     g = np.array([[-0.9, 0.1, -0.2], [0.95, -0.2, -0.1], [0.1, -0.9, -0.3], [0.2, 0.8, -0.4], [0.5, 0.1, 0.6]])
