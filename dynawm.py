@@ -49,6 +49,11 @@ def switched_mean(actor: nn.Module, standup_actor: Optional[nn.Module], z, obs_n
     return torch.where(down[:, None], standup_actor(z.detach(), obs_n), mean)
 
 
+def switched_log_std(log_std: torch.Tensor, standup_log_std: Optional[torch.Tensor], down) -> torch.Tensor:
+    """The actor's log σ (A,), or with `down` (not None) (N, A): the stand-up actor's on those rows."""
+    return log_std if down is None else torch.where(down[:, None], standup_log_std, log_std)
+
+
 class NonFiniteLoss(RuntimeError):
     """A loss became NaN or inf; the message names the loss."""
 
@@ -196,9 +201,7 @@ class Agent(nn.Module):
 
     def row_log_std(self, down: Optional[torch.Tensor] = None) -> torch.Tensor:
         """log σ of π: the actor's (A,); with a stand-up actor, (N, A) its own on the rows `down`."""
-        if down is None:
-            return self.actor.log_std
-        return torch.where(down[:, None], self.standup_actor.log_std, self.actor.log_std)
+        return switched_log_std(self.actor.log_std, getattr(self.standup_actor, "log_std", None), down)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -331,9 +334,7 @@ class Rollout:
 
     def old_log_std(self, down: Optional[torch.Tensor] = None) -> torch.Tensor:
         """π_old's log σ: the actor's (A,); with a stand-up actor, (N, A) its own on the rows `down`."""
-        if down is None:
-            return self.log_std
-        return torch.where(down[:, None], self.standup_log_std, self.log_std)
+        return switched_log_std(self.log_std, self.standup_log_std, down)
 
     def group(self, robots: torch.Tensor, adv: torch.Tensor, returns: torch.Tensor) -> "Group":
         """The rows of `robots` (indices), flattened time-major to (T·n, ...), with their Â and R̂."""

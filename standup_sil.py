@@ -74,7 +74,8 @@ class StandupMemory:
         self.length[write] += 1
 
     def _store(self, i: int) -> None:
-        if self.max_len and self.length[i] > self.max_len or not self._among_fastest(i):
+        over_limit = bool(self.max_len) and self.length[i] > self.max_len
+        if over_limit or not self._among_fastest(i):     # a segment over max_len does not enter its kind's record
             self.too_slow += 1
             return
         n = int(min(self.length[i], self.window))

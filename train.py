@@ -154,10 +154,10 @@ def resolve_schedule(base: dict, overrides: list) -> tuple:
         if k and not stages[k]["new_env"] and cfg["env"]["terrain"] != configs[k - 1]["env"]["terrain"]:
             raise ConfigError(f"schedules.{base['runner']['schedule']}[{k}] ({stages[k]['name']}) changes "
                               "env.terrain: the robots cannot carry over to another terrain, set new_env: true")
-        tilt = [c["policy"]["standup_actor_tilt"] for c in configs[k - 1:k + 1]]
-        if k and tilt[0] > 0 and tilt[1] != tilt[0]:
+        before, tilt = configs[k - 1]["policy"]["standup_actor_tilt"], cfg["policy"]["standup_actor_tilt"]
+        if k and before > 0 and tilt != before:
             raise ConfigError(f"schedules.{base['runner']['schedule']}[{k}] ({stages[k]['name']}) sets "
-                              f"policy.standup_actor_tilt={tilt[1]!r} after {tilt[0]!r}: a later stage may add the "
+                              f"policy.standup_actor_tilt={tilt!r} after {before!r}: a later stage may add the "
                               "stand-up actor, not change or drop it")
     return stages, configs, schedule.total_iterations(configs[-1], stages)
 
@@ -358,7 +358,6 @@ def set_rng_state(state: dict) -> None:
 NETWORK_KEYS = ("policy.", "algorithm.method", "algorithm.world_model", "algorithm.momentum_target",
                 "algorithm.world_model_sees_action", "env.observation.")
 STUDENT_KEYS = ("policy.student_encoder", "policy.predictor", "env.observation.history_len")
-ADDABLE_KEYS = schedule.ADDABLE                  # a resume may add the stand-up actor (a copy of the actor)
 
 
 def flat_items(cfg: dict, prefix: str = ""):
@@ -375,7 +374,7 @@ def check_same_networks(old: dict, new: dict, new_student: bool) -> None:
     mine = dict(flat_items(new))
     for key, value in flat_items(old):
         if key.startswith(NETWORK_KEYS) and not (new_student and key.startswith(STUDENT_KEYS)) \
-                and key not in ADDABLE_KEYS and key in mine and mine[key] != value:
+                and key not in schedule.ADDABLE and key in mine and mine[key] != value:
             raise ConfigError(f"--resume: the checkpoint has {key}={value!r}, this run {mine[key]!r}; the networks "
                               "cannot change on resume" + (" (--new-env --new-student starts the student afresh)"
                                                            if key.startswith(STUDENT_KEYS) else ""))
