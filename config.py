@@ -59,8 +59,8 @@ BOUNDS = {
                                          "standup_aid_tilt", "standup_sil_fastest")},
     **{f"algorithm.{k}": _POS for k in ("clip_eps", "max_grad_norm", "desired_kl", "standup_std_scale",
                                         "standup_sil_window_s")},
-    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "hop_bc_coef",
-                                           "standup_bc_coef", "standup_blend_s", "standup_noise_hold_s",
+    **{f"algorithm.{k}": _NONNEG for k in ("entropy_coef", "lambda_mse", "lambda_action", "lambda_roa",
+                                           "hop_bc_coef", "standup_bc_coef", "standup_blend_s", "standup_noise_hold_s",
                                            "standup_sil_coef", "standup_sil_max_s",
                                            "hop_bc_anchor", "student_epochs", "lr_ppo", "lr_wm", "lr_student",
                                            "lr_hop_bc")},
@@ -229,6 +229,7 @@ LEGACY_VALUES = {
     "env.rewards.standup_track_ref": CURRENT,     # unused when the term weighs 0
     "env.rewards.standup_track_sigma": CURRENT,
     "algorithm.lambda_action": 0.0,           # the student learned from L_moment + λ·L_mse alone
+    "algorithm.lambda_roa": 0.0,              # θᵗ learned from PPO and L_pred alone
     "algorithm.standup_mix": 0.0,             # no reference stand-up
     "algorithm.standup_mix_iterations": CURRENT,   # unused when standup_mix is 0
     "algorithm.standup_ref": CURRENT,

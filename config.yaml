@@ -189,6 +189,9 @@ algorithm:
   lambda_action: 0.0          # not in the paper (0 = the paper): weight of L_act, the gap between the actor's means on
                               # zˢ and on zᵗ over the students' own rows (the teacher's actions as targets, DAgger-
                               # like), added to the student step; gradients reach θˢ only (docs/choices.md)
+  lambda_roa: 0.0             # not in the paper (0 = the paper): weight of L_roa = ‖zᵗ − sg(zˢ)‖² over the teachers'
+                              # rows, added to the PPO step: θᵗ is pulled toward the student's estimate (regularized
+                              # online adaptation, Fu et al. 2022), so the actor acts on what a blind history can tell
   hop_bc_coef: 0.0            # not in the paper (0 = the paper): weight of L_hop_bc, the mean squared gap between the
                               # actor's mean leg actions and the reference hop's (env.hop_ref_actions) on the teachers'
                               # stairs-up rows, a step of its own optimizer after each PPO step (docs/choices.md)

@@ -76,6 +76,9 @@ def resolve_variant(alg: dict) -> tuple:
     if method != "dynawm" and (wm != "off" or mt):
         raise ValueError(f"algorithm.method={method} requires algorithm.world_model=off and "
                          f"algorithm.momentum_target=false (got {wm}, {mt}); use train.py --method {method}")
+    if method in ("rma", "robust") and alg.get("lambda_roa", 0) > 0:
+        raise ValueError(f"algorithm.lambda_roa={alg['lambda_roa']}: method {method} has no student to pull the "
+                         f"teacher latent toward; expected 0")
     return method, wm, mt
 
 
@@ -290,6 +293,14 @@ def loss_action(agent: Agent, z_s, obs_n, a_t, down=None) -> torch.Tensor:
     student latent against its mean on the teacher latent (a_t, detached) over the students' own rows: the latent
     error weighed by what it changes in the action. Only θˢ steps on it (the student optimizer)."""
     return (agent.mean_action(z_s, obs_n, down) - a_t).square().sum(-1).mean()
+
+
+def loss_roa(z_t, z_s) -> torch.Tensor:
+    """Not in the paper (algorithm.lambda_roa): L_roa = ‖zᵗ − sg(zˢ)‖² over the teachers' rows, zˢ the student's
+    estimate from the same rows' histories (regularized online adaptation, Fu et al. 2022): the teacher latent is
+    pulled toward what the blind history can tell, so the actor learns to act on a latent the student can reach.
+    z_s must come detached; the gradient reaches θᵗ."""
+    return l_mse(z_t, z_s)
 
 
 @torch.no_grad()
@@ -556,6 +567,8 @@ class DynaWM:
         with torch.no_grad():
             D_s.z_s = (self.agent.student_encoder(D_s.hist) if len(D_s)
                        else D_s.obs.new_zeros(0, self.agent.latent_dim))
+            if self.alg["lambda_roa"] > 0:      # not in the paper: the student's estimate on the teachers' rows
+                D_t.z_s = self.agent.student_encoder(D_t.hist)
         return D_t, D_s
 
     def world_model_step(self, mb_t: Group, mb_s: Group) -> dict:
@@ -577,7 +590,8 @@ class DynaWM:
         ag, alg = self.agent, self.alg
         mb_down = both(mb_t, mb_s, "down")           # not in the paper (the stand-up actor's rows); idle: None
         log_std, old_log_std = ag.row_log_std(mb_down), buf.old_log_std(mb_down)
-        mb_z = torch.cat([ag.policy_latent(mb_t.priv, mb_t.hist), mb_s.z_s])      # zᵗ of D^t, zˢ of D^s
+        mb_z_t = ag.policy_latent(mb_t.priv, mb_t.hist)
+        mb_z = torch.cat([mb_z_t, mb_s.z_s])                                       # zᵗ of D^t, zˢ of D^s
         mb_mean = ag.mean_action(mb_z, both(mb_t, mb_s, "obs"), mb_down)
         offset = both(mb_t, mb_s, "std_offset")        # not in the paper (standup_std_scale); idle: None
         row_log_std = log_std if offset is None else log_std + offset
@@ -590,7 +604,12 @@ class DynaWM:
         kl = gaussian_kl(both(mb_t, mb_s, "mean"), old_log_std, mb_mean, log_std)
         self._adapt_lr(kl)
         L_standup, extra = self.aids.standup_term(mb_mean[:len(mb_t)], mb_t)    # not in the paper; idle: 0
-        self._step("ppo", "loss_ppo", sum(L_ppo.values()) - alg["entropy_coef"] * entropy + L_standup)
+        L_roa = 0.0
+        if alg["lambda_roa"] > 0 and len(mb_t):   # not in the paper (algorithm.lambda_roa): θᵗ toward sg(zˢ)
+            L_roa = loss_roa(mb_z_t, mb_t.z_s)
+            extra["loss_roa"] = L_roa.item()
+        self._step("ppo", "loss_ppo", sum(L_ppo.values()) - alg["entropy_coef"] * entropy + L_standup
+                   + alg["lambda_roa"] * L_roa)
         return {**{tag: L.item() for tag, L in L_ppo.items()}, "entropy": entropy.item(), "approx_kl": kl, **extra}
 
     def value_step(self, mb_t: Group, mb_s: Group) -> dict:

@@ -895,3 +895,24 @@ def test_the_exported_policy_switches_to_the_standup_actor_as_the_agent_does():
         got = traced(hist)
     assert torch.allclose(got, want, atol=1e-6)
     assert [bool((got[i] - alone[i]).abs().max() > 0.1) for i in range(4)] == [True, False, True, False]
+
+
+def test_roa_pull_by_hand_adds_to_the_ppo_step_and_refuses_a_method_without_a_student():
+    """Not in the paper (algorithm.lambda_roa): L_roa = mean over rows of ‖zᵗ − sg(zˢ)‖² on the teachers' rows; the
+    PPO step's loss grows by λ_roa·L_roa, zˢ carries no gradient, and rma (no student) refuses the key."""
+    z_t, z_s = torch.tensor([[1.0, 2.0], [0.0, 0.0]]), torch.tensor([[0.0, 0.0], [3.0, 4.0]])
+    assert D.loss_roa(z_t, z_s).item() == pytest.approx((1 + 4 + 9 + 16) / 2)
+    losses, logs = {}, {}
+    for lam in (0.0, 2.0):
+        cfg, ag, tr = make(8, f"algorithm.lambda_roa={lam}")
+        buf = _rollout(tr, FakeEnv())
+        D_t, D_s = tr.datasets(buf)
+        tr._step = lambda name, tag, loss, lam=lam: losses.__setitem__(lam, loss.detach())
+        logs[lam] = tr.ppo_step(D_t, D_s, buf)
+    assert "loss_roa" not in logs[0.0] and not D_t.z_s.requires_grad
+    with torch.no_grad():          # the same weights and rows in both arms: the gap is 2·L_roa, worked out here
+        by_hand = (ag.teacher_encoder(D_t.priv) - ag.student_encoder(D_t.hist)).square().sum(-1).mean()
+    assert logs[2.0]["loss_roa"] == pytest.approx(by_hand.item(), rel=1e-5) and by_hand > 0
+    assert (losses[2.0] - losses[0.0]).item() == pytest.approx(2.0 * by_hand.item(), rel=1e-4)
+    with pytest.raises(ValueError, match="lambda_roa"):
+        make(8, *METHODS_OFF["rma"], "algorithm.lambda_roa=1.0")
