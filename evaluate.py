@@ -204,13 +204,14 @@ def stairs_steps(lanes: list, command_vx: float, dt: float, start_x=None) -> int
 
 def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agents_per_lane: int,
                command_vx: float, seed: int, friction=None, noise=False, randomize=False, overrides=(),
-               max_time_s=None, on_step=None, progress=None) -> dict:
+               max_time_s=None, on_step=None, progress=None, privileged=None) -> dict:
     """Run agents_per_lane robots on each lane until every robot's first episode is decided.
 
     Returns per robot: lane index, outcome code, decision time (s), and the motion metrics over the
     climb window [first riser - motion_window_before_m, goal line], pre-termination steps only.
-    `max_time_s` caps every time limit (video). `on_step(env)` is called after every step (video); `progress`
-    (a Progress) counts the steps.
+    `max_time_s` caps every time limit (video). `on_step(env, running)` is called after every step with the robots
+    still undecided (video, student_gap.py); `progress` (a Progress) counts the steps. `privileged` builds s_t for a
+    student too (default: only for the teacher, the student needs none).
     """
     p = PROTOCOL
     v = float(command_vx)
@@ -218,7 +219,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
     episode_s = 1.1 * stairs_steps(lanes, v, dt) * dt + 1.0   # the env's own time-out never comes first
     c = scene_env_cfg(cfg_env, lanes, v, episode_s, friction, noise, randomize, overrides)
     n = len(lanes) * agents_per_lane
-    env = make_env(c, n, seed, ckpt, privileged=policy == "teacher")     # the student needs no s_t
+    env = make_env(c, n, seed, ckpt, privileged=policy == "teacher" if privileged is None else privileged)
     act = make_actor(agent, policy)
     obs = env.reset()
     x0, y0 = env.base_pos[:, 0].copy(), env.base_pos[:, 1].copy()
@@ -240,7 +241,7 @@ def run_stairs(agent, policy: str, ckpt: dict, cfg_env: dict, lanes: list, agent
         motion.update(env.joint_pos, env.torques, env.joint_vel, env.base_lin_acc, in_window)
         det.update(x, done, info["time_outs"], np.abs(env.base_pos[:, 1] - y0) > half_lane)
         if on_step is not None:
-            on_step(env)
+            on_step(env, det.active)
         if progress is not None:
             progress.step(active.sum())
     return {"lane": env.terrain_type.copy(), "outcome": det.outcome.copy(), "risers_passed": passed,

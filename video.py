@@ -65,7 +65,7 @@ def render_video(path: str, ckpt_path: str, policy=None, seed: int = 0, max_time
     frames, renderers, datas, cams = [], [], [], []
     fps_every = 4  # 12.5 frames/s at the 50 Hz policy: software GL renders ~0.1 s a frame
 
-    def on_step(env):
+    def on_step(env, running):
         if not renderers:
             model = _render_model(env)
             try:

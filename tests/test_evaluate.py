@@ -615,3 +615,38 @@ def test_standup_returns_prices_lying_in_the_default_pose(capsys):
     with pytest.raises(SystemExit) as e:
         standup_returns.main([os.path.join(ROOT, "checkpoints", "dynawm.pt"), "--set", "env.no_such_key=1"])
     assert e.value.code == 2 and "unknown config key 'env.no_such_key'" in capsys.readouterr().err
+
+
+def test_student_gap_bins_by_the_next_riser_and_measures_the_gap_on_the_students_states(trained_ckpt, monkeypatch):
+    import student_gap as sg
+    riser_x = np.array([[1.0, 1.32, np.inf], [1.0, 1.32, 1.64]])
+    # 0.5 m before the first riser; 0.1 m past the first (still "next": within BEHIND_M); 0.2 m past the last
+    assert sg.riser_ahead(riser_x[[0, 0, 1]], np.array([0.5, 1.1, 1.84])) == pytest.approx([0.5, -0.1, np.inf])
+    assert sg.riser_ahead(riser_x[[1]], np.array([1.2])) == pytest.approx([0.12])   # 0.2 past the first: the second
+    b = sg.GapBins()
+    b.add(np.array([-0.3, -0.1, -0.1, 0.07, np.inf]), np.array([9.0, 1.0, 3.0, 0.5, 0.25]), np.array([9.0, 2, 4, 1, 1]))
+    rows = b.rows()
+    assert [r["steps"] for r in rows] == [2, 0, 0, 1, 0, 0, 0, 1]          # -0.3 is dropped, inf in the open bin
+    assert rows[0]["latent_gap"] == pytest.approx(2.0) and rows[0]["action_gap"] == pytest.approx(3.0)
+    assert rows[1]["latent_gap"] is None and rows[-1]["latent_gap"] == pytest.approx(0.25)
+
+    ckpt = checkpoint.read_checkpoint(trained_ckpt)
+    agent = checkpoint.build_agent(ckpt).eval()
+    cfg_env = C.upgrade_config(ckpt["config"])[0]["env"]
+    cfg_env["sim"]["nthread"] = 1
+    # a teacher whose latent is the student's, then the student's shifted by a known vector: the gaps follow exactly
+    cache, real_student = {}, agent.student_latent
+
+    def student(h):
+        cache["z"] = real_student(h)
+        return cache["z"]
+    monkeypatch.setattr(agent, "student_latent", student)
+    for shift, want in ((0.0, 0.0), (0.5, 0.25 * agent.latent_dim)):
+        monkeypatch.setattr(agent, "teacher_latent", lambda s, shift=shift: cache.pop("z") + shift)
+        out = sg.run_gap(agent, ckpt, cfg_env, 0.12, 0.32, agents=2)
+        filled = [r for r in out["bins"] if r["steps"]]
+        assert filled and sum(r["steps"] for r in filled) > 20           # the tiny policy falls on the run-up
+        for r in filled:
+            assert r["latent_gap"] == pytest.approx(want, abs=1e-5)
+            if shift == 0.0:
+                assert r["action_gap"] == pytest.approx(0.0, abs=1e-10)
