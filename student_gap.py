@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 import numpy as np
 
@@ -131,7 +132,8 @@ def main(argv=None) -> int:
         if agent.student_encoder is None or agent.teacher_encoder is None:
             raise EvalError(f"method {agent.method!r} lacks a teacher or a student encoder: no gap to measure")
     except (OSError, ValueError, ConfigError, EvalError) as e:
-        p.exit(2, f"student_gap.py: error: {e}\n")
+        print(f"student_gap.py: error: {e}", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     cfg_env = upgrade_config(ckpt["config"])[0]["env"]
     cfg_env["sim"]["nthread"] = 1

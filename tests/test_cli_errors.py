@@ -1,4 +1,4 @@
-"""Bad input to train.py and evaluate.py: one line naming the problem, exit code 2, before any work, nothing left
+"""Bad input to train.py, evaluate.py and student_gap.py: one line naming the problem, exit code 2, before any work, nothing left
 behind. Two cases run as subprocesses (the command line itself), the others call main() in this process."""
 import os
 import subprocess
@@ -10,9 +10,10 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import evaluate  # noqa: E402
+import student_gap  # noqa: E402
 import train  # noqa: E402
 
-MAINS = {"train.py": train.main, "evaluate.py": evaluate.main}
+MAINS = {"train.py": train.main, "evaluate.py": evaluate.main, "student_gap.py": student_gap.main}
 TINY = ["--num-envs", "8", "--no-progress", "--schedule", "paper", "--set", "env.sim.nthread=1",
         "--set", "runner.torch_threads=1", "--set", "algorithm.num_steps=4"]
 
@@ -54,6 +55,9 @@ def cases(tmp, ckpt):
          "--resume: the checkpoint has algorithm.world_model='res', this run 'mlp'"),
         ("evaluate.py", [ckpt, "--quick", "--out", os.path.join(a_file, "out")], "a_file is a file, not a folder"),
         ("evaluate.py", [os.path.dirname(ckpt), "--quick", "--out", fresh], "is a folder, not a checkpoint file"),
+        ("student_gap.py", [ckpt, "--agents", "0", "--out", fresh], "--agents must be >= 1, got 0"),
+        ("student_gap.py", [ckpt, "--tread", "2", "--out", fresh], "--tread must be in [0.2, 0.6] m, got 2.0"),
+        ("student_gap.py", [ckpt, "--out", os.path.join(a_file, "out")], "a_file is a file, not a folder"),
         ("evaluate.py", [ckpt, "--quick", "--set", "env.episode_length_s=abc", "--out", fresh],
          "env.episode_length_s='abc': expected a number"),
     ]
