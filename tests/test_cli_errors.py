@@ -1,5 +1,5 @@
-"""Bad input to train.py, evaluate.py and student_gap.py: one line naming the problem, exit code 2, before any work, nothing left
-behind. Two cases run as subprocesses (the command line itself), the others call main() in this process."""
+"""Bad input to train.py, evaluate.py and student_gap.py: one line naming the problem, exit code 2, before any work,
+nothing left behind. Two cases run as subprocesses (the command line itself), the others call main() in this process."""
 import os
 import subprocess
 import sys
